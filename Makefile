@@ -1,0 +1,49 @@
+# mocap7 — every target uses the virtualenv .venv/ made by `make install`.
+PY      ?= python3.11
+VENV    := .venv
+BIN     := $(VENV)/bin
+MOCAP7  := $(BIN)/mocap7
+STAMP   := $(VENV)/.installed
+SHARED  ?= ../shared
+
+.PHONY: install demo test test-fast node bench-accuracy bench-speed test-blender clean
+
+$(STAMP): pyproject.toml
+	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY) on PATH"; exit 1; }
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+node_modules/.installed: package.json
+	npm install --no-audit --no-fund --loglevel=error
+	touch node_modules/.installed
+
+node: node_modules/.installed
+
+# The main job on a shipped fixture with the embedded default character.
+demo: install
+	@mkdir -p out
+	$(MOCAP7) info fixtures/walk_normal.m7
+	$(MOCAP7) solve fixtures/walk_normal.m7 -o out/demo.bvh --report out/demo.report.json
+	@echo "wrote out/demo.bvh (and out/demo.report.json)"
+
+test: install node
+	$(BIN)/python -m pytest -q -p no:cacheprovider
+
+test-fast: install
+	$(BIN)/python -m pytest -q -p no:cacheprovider -m "not slow"
+
+bench-accuracy: install
+	$(BIN)/python bench/accuracy.py --shared $(SHARED)
+
+bench-speed: install
+	$(BIN)/python bench/speed.py
+
+test-blender: install
+	bash bench/blender/run.sh
+
+clean:
+	rm -rf $(VENV) node_modules out bench/work

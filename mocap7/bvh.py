@@ -1,0 +1,336 @@
+"""BVH reading and writing.
+
+BVH conventions handled here (and nowhere else): Euler angles in degrees,
+channels listed per joint in the file's own order, rotations composed
+intrinsically in channel order (``Zrotation Xrotation Yrotation`` means
+R = Rz * Rx * Ry), positions in the file's units. Inside mocap7 a BVH
+becomes a `Skeleton` plus a `Motion` (local quaternions, w-first, and local
+translations), see skeleton.py.
+
+Units: BVH carries none. `guess_units_m` looks at the skeleton's height
+(a human of 100..250 -> centimetres, 1..2.5 -> metres, 30..100 -> inches).
+"""
+from __future__ import annotations
+
+import io
+import math
+import re
+
+import numpy as np
+
+from . import quat as Q
+from .errors import DataError
+from .skeleton import Motion, Skeleton
+
+_VALID_CHANNELS = {"xposition", "yposition", "zposition", "xrotation", "yrotation", "zrotation"}
+
+
+def _tokens(text: str):
+    for m in re.finditer(r"\{|\}|[^\s{}]+", text):
+        yield m.group(0)
+
+
+def parse(text: str, source: str = "BVH") -> Motion:
+    """Parse BVH text into a Motion. Raises DataError with a one-line reason."""
+    head, sep, tail = text.partition("MOTION")
+    if not text.lstrip().startswith("HIERARCHY"):
+        raise DataError(f"{source}: not a BVH file (no HIERARCHY at the start)")
+    if not sep:
+        raise DataError(f"{source}: BVH has no MOTION section")
+    toks = list(_tokens(head))[1:]
+    names: list[str] = []
+    parents: list[int] = []
+    offsets: list[list[float]] = []
+    channels: list[list[str]] = []
+    end_sites: dict[int, np.ndarray] = {}
+    stack: list[int] = []
+    i = 0
+    pending_end = False
+
+    def need(n):
+        if i + n > len(toks):
+            raise DataError(f"{source}: broken BVH hierarchy (ends early)")
+
+    try:
+        while i < len(toks):
+            t = toks[i]
+            tu = t.upper()
+            if tu in ("ROOT", "JOINT"):
+                need(2)
+                if tu == "ROOT" and names and not stack:
+                    raise DataError(f"{source}: more than one ROOT is not supported")
+                names.append(toks[i + 1])
+                parents.append(stack[-1] if stack else -1)
+                offsets.append([0.0, 0.0, 0.0])
+                channels.append([])
+                i += 2
+                if i >= len(toks) or toks[i] != "{":
+                    raise DataError(f"{source}: broken BVH hierarchy (expected '{{' after {names[-1]})")
+                stack.append(len(names) - 1)
+                i += 1
+            elif tu == "END":
+                need(3)
+                if not stack:
+                    raise DataError(f"{source}: broken BVH hierarchy (End Site outside a joint)")
+                i += 2  # End Site
+                if toks[i] != "{":
+                    raise DataError(f"{source}: broken BVH hierarchy (expected '{{' after End Site)")
+                i += 1
+                need(5)
+                if toks[i].upper() != "OFFSET":
+                    raise DataError(f"{source}: broken BVH hierarchy (End Site without OFFSET)")
+                end_sites[stack[-1]] = np.array([float(x) for x in toks[i + 1:i + 4]])
+                i += 4
+                if toks[i] != "}":
+                    raise DataError(f"{source}: broken BVH hierarchy (unclosed End Site)")
+                i += 1
+            elif tu == "OFFSET":
+                need(4)
+                if not stack:
+                    raise DataError(f"{source}: broken BVH hierarchy (OFFSET outside a joint)")
+                offsets[stack[-1]] = [float(x) for x in toks[i + 1:i + 4]]
+                i += 4
+            elif tu == "CHANNELS":
+                need(2)
+                if not stack:
+                    raise DataError(f"{source}: broken BVH hierarchy (CHANNELS outside a joint)")
+                n = int(toks[i + 1])
+                if n < 0 or n > 6:
+                    raise DataError(f"{source}: joint {names[stack[-1]]} has {n} channels (expected 0..6)")
+                need(2 + n)
+                ch = toks[i + 2:i + 2 + n]
+                for c in ch:
+                    if c.lower() not in _VALID_CHANNELS:
+                        raise DataError(f"{source}: joint {names[stack[-1]]}: unknown channel {c!r}")
+                channels[stack[-1]] = ch
+                i += 2 + n
+            elif t == "}":
+                if not stack:
+                    raise DataError(f"{source}: broken BVH hierarchy (unbalanced '}}')")
+                stack.pop()
+                i += 1
+            else:
+                raise DataError(f"{source}: broken BVH hierarchy (unexpected {t!r})")
+    except ValueError:
+        raise DataError(f"{source}: broken BVH hierarchy (a number is not a number)") from None
+    if stack:
+        raise DataError(f"{source}: broken BVH hierarchy (unclosed '{{')")
+    if not names:
+        raise DataError(f"{source}: BVH has no joints")
+    del pending_end
+
+    m = re.match(r"\s*Frames:\s*(\d+)\s*Frame\s+Time:\s*([-+0-9.eE]+)\s*", tail)
+    if not m:
+        raise DataError(f"{source}: BVH MOTION section lacks 'Frames:' / 'Frame Time:'")
+    nframes = int(m.group(1))
+    frame_time = float(m.group(2))
+    if not (frame_time > 0 and math.isfinite(frame_time)):
+        raise DataError(f"{source}: BVH Frame Time must be positive, got {m.group(2)}")
+    body = tail[m.end():]
+    nch = sum(len(c) for c in channels)
+    try:
+        vals = np.array(body.split(), dtype=np.float64)
+    except ValueError:
+        raise DataError(f"{source}: BVH motion data contains something that is not a number") from None
+    if nch == 0:
+        raise DataError(f"{source}: BVH has no channels")
+    if vals.size % nch != 0:
+        # tell a wrong channel count from a truncated file
+        lines = [ln for ln in body.splitlines() if ln.strip()]
+        bad = [k for k, ln in enumerate(lines) if len(ln.split()) != nch]
+        if bad and len(bad) < len(lines) - 1 or (bad and bad[0] != len(lines) - 1):
+            raise DataError(f"{source}: BVH frame {bad[0]} has {len(lines[bad[0]].split())} values, "
+                            f"the hierarchy declares {nch} channels")
+        raise DataError(f"{source}: BVH motion data is truncated ({vals.size} values is not a whole "
+                        f"number of {nch}-channel frames)")
+    got = vals.size // nch
+    if got < nframes:
+        raise DataError(f"{source}: BVH declares {nframes} frames but holds {got} (truncated?)")
+    data = vals.reshape(got, nch)[:nframes]
+    skel = Skeleton(names, np.array(parents), np.array(offsets), channels, end_sites)
+    skel.units_m = guess_units_m(skel)
+    rot, trans = channels_to_local(skel, data)
+    return Motion(skel, rot, trans, frame_time)
+
+
+def load(path: str) -> Motion:
+    from .fileio import read_input_bytes
+    raw = read_input_bytes(path, "BVH file")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        text = raw.decode("latin-1")
+    if "\x00" in text[:4096]:
+        raise DataError(f"{path}: not a BVH file (binary data)")
+    return parse(text, path)
+
+
+def channels_to_local(skel: Skeleton, data: np.ndarray):
+    """(F, C) channel values -> local rotations (F, J, 4), translations (F, J, 3)."""
+    F = data.shape[0]
+    J = skel.n
+    rot = np.empty((F, J, 4))
+    trans = np.broadcast_to(skel.offsets, (F, J, 3)).copy()
+    col = 0
+    for j in range(J):
+        ch = skel.channels[j]
+        rcols, raxes = [], ""
+        for k, c in enumerate(ch):
+            cl = c.lower()
+            if cl.endswith("position"):
+                trans[:, j, "xyz".index(cl[0])] = data[:, col + k]
+            else:
+                rcols.append(col + k)
+                raxes += cl[0].upper()
+        if rcols:
+            ang = np.radians(data[:, rcols])
+            q = Q.from_axis_angle(Q._AXES[raxes[0]], ang[:, 0])
+            for a in range(1, len(raxes)):
+                q = Q.mul(q, Q.from_axis_angle(Q._AXES[raxes[a]], ang[:, a]))
+            rot[:, j] = q
+        else:
+            rot[:, j] = Q.IDENTITY
+        col += len(ch)
+    return rot, trans
+
+
+def local_to_channels(skel: Skeleton, rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
+    """Local rotations/translations -> (F, C) channel values (degrees, units)."""
+    F = rot.shape[0]
+    cols = []
+    for j in range(skel.n):
+        ch = skel.channels[j]
+        raxes = "".join(c[0].upper() for c in ch if c.lower().endswith("rotation"))
+        eul = None
+        if len(raxes) == 3:
+            eul = np.degrees(Q.to_euler(rot[:, j], raxes))
+            # keep angles continuous across frames (no +-180 jumps)
+            eul = _unwrap_deg(eul)
+        elif raxes:
+            raise DataError(f"joint {skel.names[j]}: {len(raxes)} rotation channels are not supported for output")
+        ri = 0
+        for c in ch:
+            cl = c.lower()
+            if cl.endswith("position"):
+                cols.append(trans[:, j, "xyz".index(cl[0])])
+            else:
+                cols.append(eul[:, ri])
+                ri += 1
+    return np.stack(cols, axis=1) if cols else np.zeros((F, 0))
+
+
+def _unwrap_deg(e: np.ndarray) -> np.ndarray:
+    return np.degrees(np.unwrap(np.radians(e), axis=0))
+
+
+def hierarchy_text(skel: Skeleton) -> str:
+    out = io.StringIO()
+    out.write("HIERARCHY\n")
+
+    def rec(j, depth):
+        ind = "\t" * depth
+        kw = "ROOT" if skel.parents[j] < 0 else "JOINT"
+        out.write(f"{ind}{kw} {skel.names[j]}\n{ind}{{\n")
+        o = skel.offsets[j]
+        out.write(f"{ind}\tOFFSET {o[0]:.6f} {o[1]:.6f} {o[2]:.6f}\n")
+        ch = skel.channels[j]
+        out.write(f"{ind}\tCHANNELS {len(ch)}{''.join(' ' + c for c in ch)}\n")
+        kids = skel.children(j)
+        for c in kids:
+            rec(c, depth + 1)
+        if not kids or j in skel.end_sites:
+            e = skel.end_sites.get(j, np.zeros(3))
+            out.write(f"{ind}\tEnd Site\n{ind}\t{{\n{ind}\t\tOFFSET {e[0]:.6f} {e[1]:.6f} {e[2]:.6f}\n{ind}\t}}\n")
+        out.write(f"{ind}}}\n")
+
+    rec(0, 0)
+    return out.getvalue()
+
+
+def format_table(values: np.ndarray, decimals: int = 5) -> bytes:
+    """Format an (F, C) float table as whitespace-separated text lines, fast.
+
+    Vectorised fixed-point formatting: each column gets a fixed width (its
+    largest magnitude decides), numbers are right-aligned with leading
+    spaces, one space between columns, '\\n' after each row. Values are
+    rounded to `decimals` places (half away from zero)."""
+    v = np.asarray(values, dtype=np.float64)
+    F, C = v.shape
+    if F == 0:
+        return b""
+    v = np.where(np.isfinite(v), v, 0.0)
+    scale = 10 ** decimals
+    iv = np.rint(np.abs(v) * scale).astype(np.int64)
+    neg = (v < 0) & (iv > 0)
+    ip = iv // scale
+    fp = iv % scale
+    # integer digits per column
+    maxint = ip.max(axis=0)
+    nint = np.maximum(1, np.floor(np.log10(np.maximum(maxint, 1))).astype(int) + 1)
+    widths = nint + 1 + (decimals + 1 if decimals > 0 else 0)  # sign + int + '.' + frac
+    line_w = int(widths.sum()) + C  # separators + newline
+    buf = np.full((F, line_w), ord(" "), dtype=np.uint8)
+    pos = 0
+    for c in range(C):
+        w = int(widths[c])
+        ni = int(nint[c])
+        start = pos + (1 if c > 0 else 0)
+        if c > 0:
+            pos += 1
+        # fraction
+        if decimals > 0:
+            f = fp[:, c].copy()
+            for k in range(decimals):
+                buf[:, start + w - 1 - k] = ord("0") + (f % 10)
+                f //= 10
+            buf[:, start + w - 1 - decimals] = ord(".")
+        # integer part, right-aligned before the point
+        n = ip[:, c].copy()
+        int_end = start + w - (decimals + 1 if decimals > 0 else 0)  # exclusive
+        ndig = np.maximum(1, np.floor(np.log10(np.maximum(n, 1))).astype(int) + 1)
+        for k in range(ni):
+            d = (n // (10 ** k)) % 10
+            col = int_end - 1 - k
+            buf[:, col] = np.where(k < ndig, ord("0") + d, ord(" "))
+        # sign just before the first digit
+        sign_col = int_end - 1 - ndig  # per row
+        rows = np.nonzero(neg[:, c])[0]
+        buf[rows, sign_col[rows]] = ord("-")
+        pos = start + w
+    buf[:, -1] = ord("\n")
+    return buf.tobytes()
+
+
+def dumps_header(skel: Skeleton, frames: int, frame_time: float) -> bytes:
+    return (hierarchy_text(skel) + f"MOTION\nFrames: {frames}\nFrame Time: {frame_time:.10g}\n").encode()
+
+
+def write(path: str, motion: Motion, decimals: int = 5, force: bool = True) -> None:
+    """Write a Motion as BVH (atomically; '-' is stdout)."""
+    from .fileio import atomic_output
+    data = local_to_channels(motion.skeleton, motion.rotations, motion.translations)
+    with atomic_output(path, force=force) as f:
+        write_to(f, motion.skeleton, data, motion.frame_time, decimals)
+
+
+def write_to(f, skel: Skeleton, data: np.ndarray, frame_time: float, decimals: int = 5, chunk: int = 20000):
+    f.write(dumps_header(skel, data.shape[0], frame_time))
+    for a in range(0, data.shape[0], chunk):
+        f.write(format_table(data[a:a + chunk], decimals))
+
+
+def guess_units_m(skel: Skeleton) -> float:
+    """Metres per unit from the skeleton's extent (humans are 1..2.5 m)."""
+    from .skeleton import rest_fk
+    _, p = rest_fk(skel)
+    ext = float(np.max(np.ptp(p, axis=0))) if skel.n > 1 else 0.0
+    if ext <= 0:
+        return 0.01
+    if ext < 4.0:
+        return 1.0
+    if ext < 25.0:
+        return 0.1  # decimetres (rare)
+    if ext < 110.0 and ext > 40.0:
+        # a human of 40..110 units: inches (1.0..2.8 m)
+        return 0.0254
+    return 0.01

@@ -1,0 +1,234 @@
+"""Quaternions as plain arrays.
+
+Convention, stated once for the whole project:
+  * shape (..., 4), component order (w, x, y, z) -- scalar first;
+  * Hamilton product, `mul(a, b)` applies b first, then a;
+  * active rotations: `rotate(q, v)` turns vector v by q in a fixed frame;
+  * a joint's global rotation is `mul(parent_global, local)`.
+Formats that differ (scipy and glTF: x, y, z, w; the Flock: conjugate,
+scalar first; BVH: Euler degrees) are converted at the edges only, with
+`from_xyzw` / `to_xyzw` / `from_euler` / `to_euler`.
+Functions broadcast over leading axes and trust their input (unit
+quaternions where a rotation is meant).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def identity(shape=()) -> np.ndarray:
+    q = np.zeros(tuple(np.atleast_1d(shape)) + (4,) if shape != () else (4,))
+    q[..., 0] = 1.0
+    return q
+
+
+def normalize(q: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    return q / np.where(n > 0, n, 1.0)
+
+
+def conj(q: np.ndarray) -> np.ndarray:
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+inv = conj  # for unit quaternions
+
+
+def mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a*b (b applied first)."""
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], axis=-1)
+
+
+def inv_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """conj(a) * b."""
+    return mul(conj(a), b)
+
+
+def mul_inv(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a * conj(b)."""
+    return mul(a, conj(b))
+
+
+def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors v (..., 3) by unit quaternions q (..., 4)."""
+    w = q[..., :1]
+    u = q[..., 1:]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def inv_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    return rotate(conj(q), v)
+
+
+def to_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 4) -> (..., 3, 3), columns are the rotated basis vectors."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    m = np.empty(q.shape[:-1] + (3, 3))
+    m[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    m[..., 0, 1] = 2 * (x * y - w * z)
+    m[..., 0, 2] = 2 * (x * z + w * y)
+    m[..., 1, 0] = 2 * (x * y + w * z)
+    m[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    m[..., 1, 2] = 2 * (y * z - w * x)
+    m[..., 2, 0] = 2 * (x * z - w * y)
+    m[..., 2, 1] = 2 * (y * z + w * x)
+    m[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return m
+
+
+def from_matrix(m: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices -> (..., 4), w >= 0 (Shepperd's method)."""
+    m = np.asarray(m, dtype=float)
+    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
+    tr = m00 + m11 + m22
+    cand = np.stack([
+        np.stack([1 + tr, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1),
+        np.stack([m[..., 2, 1] - m[..., 1, 2], 1 + m00 - m11 - m22, m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]], -1),
+        np.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0], 1 - m00 + m11 - m22, m[..., 1, 2] + m[..., 2, 1]], -1),
+        np.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 - m00 - m11 + m22], -1),
+    ], axis=-2)
+    k = np.argmax(np.stack([tr, m00, m11, m22], -1), axis=-1)
+    q = np.take_along_axis(cand, k[..., None, None], axis=-2)[..., 0, :]
+    q = normalize(q)
+    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
+
+
+def from_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """axis (..., 3) (normalised here), angle (...) radians."""
+    axis = np.asarray(axis, dtype=float)
+    n = np.linalg.norm(axis, axis=-1, keepdims=True)
+    axis = axis / np.where(n > 0, n, 1.0)
+    half = 0.5 * np.asarray(angle, dtype=float)[..., None]
+    return np.concatenate([np.cos(half), np.sin(half) * axis], axis=-1)
+
+
+def from_rotvec(rv: np.ndarray) -> np.ndarray:
+    rv = np.asarray(rv, dtype=float)
+    ang = np.linalg.norm(rv, axis=-1)
+    half = 0.5 * ang
+    s = np.where(ang > 1e-12, np.sin(half) / np.where(ang > 1e-12, ang, 1.0), 0.5 - ang * ang / 48.0)
+    return np.concatenate([np.cos(half)[..., None], rv * s[..., None]], axis=-1)
+
+
+def to_rotvec(q: np.ndarray) -> np.ndarray:
+    q = q * np.where(q[..., :1] < 0, -1.0, 1.0)
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1)
+    ang = 2.0 * np.arctan2(s, q[..., 0])
+    k = np.where(s > 1e-12, ang / np.where(s > 1e-12, s, 1.0), 2.0)
+    return v * k[..., None]
+
+
+def angle(q: np.ndarray) -> np.ndarray:
+    """Rotation angle (radians, 0..pi) of each quaternion."""
+    return 2.0 * np.arctan2(np.linalg.norm(q[..., 1:], axis=-1), np.abs(q[..., 0]))
+
+
+def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Geodesic angle (radians) between rotations a and b."""
+    d = np.abs(np.sum(a * b, axis=-1))
+    return 2.0 * np.arccos(np.clip(d, 0.0, 1.0))
+
+
+def between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The shortest rotation taking direction u to direction v (..., 3)."""
+    u = u / np.linalg.norm(u, axis=-1, keepdims=True)
+    v = v / np.linalg.norm(v, axis=-1, keepdims=True)
+    c = np.sum(u * v, axis=-1)
+    axis = np.cross(u, v)
+    q = np.concatenate([(1.0 + c)[..., None], axis], axis=-1)
+    # opposite vectors: rotate pi about any axis perpendicular to u
+    opp = (1.0 + c) < 1e-9
+    if np.any(opp):
+        alt = np.cross(u, np.array([1.0, 0.0, 0.0]))
+        small = np.linalg.norm(alt, axis=-1) < 1e-6
+        alt = np.where(small[..., None], np.cross(u, np.array([0.0, 1.0, 0.0])), alt)
+        q = np.where(opp[..., None], np.concatenate([np.zeros_like(c)[..., None], alt], -1), q)
+    return normalize(q)
+
+
+def unroll(q: np.ndarray, axis: int = 0) -> np.ndarray:
+    """Make a sequence sign-continuous along `axis` (q and -q are one rotation)."""
+    q = np.moveaxis(np.array(q, dtype=float), axis, 0)
+    if q.shape[0] > 1:
+        d = np.sum(q[1:] * q[:-1], axis=-1)
+        flip = np.cumsum(d < 0, axis=0) % 2 == 1
+        q[1:] = np.where(flip[..., None], -q[1:], q[1:])
+    return np.moveaxis(q, 0, axis)
+
+
+def slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Spherical interpolation from a (t=0) to b (t=1); t broadcasts (...)."""
+    t = np.asarray(t, dtype=float)[..., None]
+    d = np.sum(a * b, axis=-1, keepdims=True)
+    b = np.where(d < 0, -b, b)
+    d = np.abs(d)
+    th = np.arccos(np.clip(d, -1.0, 1.0))
+    s = np.sin(th)
+    small = s < 1e-6
+    wa = np.where(small, 1.0 - t, np.sin((1.0 - t) * th) / np.where(small, 1.0, s))
+    wb = np.where(small, t, np.sin(t * th) / np.where(small, 1.0, s))
+    return normalize(wa * a + wb * b)
+
+
+def from_xyzw(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=float)
+    return np.concatenate([q[..., 3:4], q[..., :3]], axis=-1)
+
+
+def to_xyzw(q: np.ndarray) -> np.ndarray:
+    return np.concatenate([q[..., 1:4], q[..., 0:1]], axis=-1)
+
+
+_AXES = {"X": np.array([1.0, 0, 0]), "Y": np.array([0, 1.0, 0]), "Z": np.array([0, 0, 1.0])}
+
+
+def from_euler(angles: np.ndarray, order: str) -> np.ndarray:
+    """Intrinsic Euler angles (radians, (..., 3), in the order given) as BVH
+    writes them: for order "ZXY" the rotation is Rz(a0) * Rx(a1) * Ry(a2)."""
+    angles = np.asarray(angles, dtype=float)
+    q = from_axis_angle(_AXES[order[0]], angles[..., 0])
+    for i in (1, 2):
+        q = mul(q, from_axis_angle(_AXES[order[i]], angles[..., i]))
+    return q
+
+
+def to_euler(q: np.ndarray, order: str) -> np.ndarray:
+    """Inverse of from_euler for any of the six Tait-Bryan orders (radians)."""
+    m = to_matrix(q)
+    i, j, k = ("XYZ".index(c) for c in order)
+    # sign of the permutation (i, j, k)
+    sign = 1.0 if (j - i) % 3 == 1 else -1.0
+    # R = R_i(a) R_j(b) R_k(c): m[i,k] = sign * sin(b)
+    sb = np.clip(sign * m[..., i, k], -1.0, 1.0)
+    b = np.arcsin(sb)
+    a = np.arctan2(-sign * m[..., j, k], m[..., k, k])
+    c = np.arctan2(-sign * m[..., i, j], m[..., i, i])
+    # gimbal lock: cos(b) ~ 0 -> put everything in a
+    lock = np.abs(sb) > 1.0 - 1e-10
+    if np.any(lock):
+        a_l = np.arctan2(sign * m[..., k, j], m[..., j, j])
+        a = np.where(lock, a_l, a)
+        c = np.where(lock, 0.0, c)
+    return np.stack([a, b, c], axis=-1)
+
+
+def swing_twist(q: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Split q = swing * twist, twist about `axis` (..., 3, unit)."""
+    axis = np.broadcast_to(axis, q.shape[:-1] + (3,))
+    p = np.sum(q[..., 1:] * axis, axis=-1, keepdims=True) * axis
+    twist = np.concatenate([q[..., :1], p], axis=-1)
+    n = np.linalg.norm(twist, axis=-1, keepdims=True)
+    twist = np.where(n > 1e-9, twist / np.where(n > 1e-9, n, 1.0), identity(q.shape[:-1]) if q.ndim > 1 else IDENTITY)
+    swing = mul(q, conj(twist))
+    return swing, twist
