@@ -1,0 +1,177 @@
+"""The pure Flock of Birds codec: words, records, framing, resync, counters."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mocap7 import fob
+
+
+def _frames(F=40, S=7, seed=0):
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(-140, 140, (F, S, 3))
+    q = rng.normal(size=(F, S, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return pos, q
+
+
+def test_word_formula_pins_the_documented_layout():
+    # raw 0x1234 -> b0 = X8..X2 = (0x1234 >> 2) & 0x7F, b1 = X15..X9
+    b = fob.encode_words(np.array([[0x1234]]))
+    assert b.tolist() == [[(0x1234 >> 2) & 0x7F, (0x1234 >> 9) & 0x7F]]
+    assert fob.decode_words(b).tolist() == [[0x1234]]
+    neg = fob.encode_words(np.array([[-4]]))
+    assert fob.decode_words(neg).tolist() == [[-4]]
+    # phase bit is ignored by the word decoder
+    assert fob.decode_words(b | np.array([[0x80, 0]], np.uint8)).tolist() == [[0x1234]]
+
+
+def test_record_layout_phase_bit_and_address_byte():
+    pos, q = _frames(F=2, S=3)
+    data = np.frombuffer(fob.encode_frames(pos, q), np.uint8)
+    assert data.size == 2 * 3 * fob.RECORD_BYTES
+    rec = data.reshape(-1, 15)
+    assert np.all(rec[:, 0] & 0x80)
+    assert not np.any(rec[:, 1:] & 0x80)
+    assert rec[:, 14].tolist() == [1, 2, 3, 1, 2, 3]
+
+
+def test_round_trip_within_quantisation():
+    pos, q = _frames()
+    p2, q2, valid, c, offs = fob.decode_bytes(fob.encode_frames(pos, q), birds=7)
+    assert valid.all() and p2.shape == pos.shape
+    assert np.abs(p2 - pos).max() <= 144.0 / 32768 * 2 + 1e-9
+    assert np.abs(q2 - q).max() <= 2 / 32768 + 1e-9
+    assert c["frames"] == 40 and c["complete_frames"] == 40
+    assert c["resyncs"] == 0 and c["bytes_discarded"] == 0
+    assert offs.tolist() == list(range(0, 40 * 105, 105))
+
+
+@pytest.mark.parametrize("fs", [36.0, 72.0, 144.0])
+def test_full_scale_and_clipping(fs):
+    pos = np.array([[[fs * 2, -fs * 2, 0.5 * fs]]])
+    q = np.array([[[1.0, -1.0, 0.0, 0.5]]])
+    p2, q2, v, _, _ = fob.decode_bytes(fob.encode_frames(pos, q, fs), birds=1, full_scale_in=fs)
+    assert v.all()
+    assert p2[0, 0, 0] == pytest.approx(fs * (32764 / 32768))
+    assert p2[0, 0, 1] == pytest.approx(-fs)
+    assert p2[0, 0, 2] == pytest.approx(0.5 * fs)
+    assert q2[0, 0].tolist() == pytest.approx([32764 / 32768, -1.0, 0.0, 0.5])
+
+
+def test_nan_records_are_dropouts():
+    pos, q = _frames(F=5)
+    pos[2, 3] = np.nan
+    q[4, 6] = np.nan
+    p2, _, valid, c, _ = fob.decode_bytes(fob.encode_frames(pos, q))
+    assert valid.shape == (5, 7)
+    assert np.argwhere(~valid).tolist() == [[2, 3], [4, 6]]
+    assert np.isnan(p2[2, 3]).all()
+    assert c["missing_records"] == [0, 0, 0, 1, 0, 0, 1]
+    assert c["resyncs"] == 0       # a missing record is not noise
+
+
+def _damage(data: bytes, kind: str, recs, seed=1):
+    """Damage one byte in each record index of `recs` (positions inside the record seeded)."""
+    rng = np.random.default_rng(seed)
+    b = bytearray(data)
+    drop = []
+    for r in recs:
+        i = r * 15 + int(rng.integers(1, 14))
+        if kind == "stray_phase":
+            b[i] |= 0x80
+        elif kind == "clear_phase":
+            b[r * 15] &= 0x7F
+        elif kind == "lost_byte":
+            drop.append(r * 15 + int(rng.integers(0, 15)))
+        elif kind == "bad_address":
+            b[r * 15 + 14] = 0x55
+    for i in sorted(drop, reverse=True):
+        del b[i]
+    return bytes(b)
+
+
+@pytest.mark.parametrize("kind", ["stray_phase", "clear_phase", "lost_byte", "bad_address"])
+def test_noise_costs_exactly_the_damaged_records(kind):
+    pos, q = _frames(F=60)
+    clean = fob.encode_frames(pos, q)
+    recs = [3, 50, 51 + 7 * 3, 200, 7 * 60 - 1]   # non-adjacent records, one the very last
+    _, _, valid, c, _ = fob.decode_bytes(_damage(clean, kind, recs))
+    assert valid.shape[0] == 60, "frames must stay aligned after resync"
+    lost = sorted((r // 7, r % 7) for r in recs)
+    assert np.argwhere(~valid).tolist() == [list(x) for x in lost]
+    assert sum(c["missing_records"]) == len(recs)
+    assert c["resyncs"] == len(recs)
+    assert c["complete_frames"] == 60 - len({r // 7 for r in recs})
+
+
+def test_leading_garbage_and_partial_first_record_are_discarded():
+    pos, q = _frames(F=3)
+    data = b"\x00\x11\x13\xff\x01" + fob.encode_frames(pos, q)[7:]
+    _, _, valid, c, _ = fob.decode_bytes(data)
+    # the first record (bird 1 of frame 0) is cut; frame 0 keeps birds 2..7
+    assert valid.shape == (3, 7)
+    assert not valid[0, 0] and valid[0, 1:].all() and valid[1:].all()
+    assert c["resyncs"] == 1
+    assert c["bytes_discarded"] == 5 + 8
+
+
+def test_truncated_tail_yields_partial_last_frame():
+    pos, q = _frames(F=3)
+    data = fob.encode_frames(pos, q)[:-20]     # bird 7 and part of bird 6 of frame 2
+    _, _, valid, c, _ = fob.decode_bytes(data)
+    assert valid.shape == (3, 7)
+    assert valid[2, :5].all() and not valid[2, 5:].any()
+
+
+def test_streaming_in_any_pieces_equals_whole(seed=3):
+    pos, q = _frames(F=200, seed=seed)
+    data = _damage(fob.encode_frames(pos, q), "stray_phase", [10, 400, 999])
+    whole = fob.decode_bytes(data)
+    rng = np.random.default_rng(seed)
+    for pieces in (1, 7, 500, len(data)):
+        cuts = np.sort(rng.choice(np.arange(1, len(data)), size=min(pieces, len(data) - 1), replace=False))
+        d = fob.Decoder(7, 144.0)
+        out = [d.feed(part.tobytes()) for part in np.split(np.frombuffer(data, np.uint8), cuts)]
+        fb = fob.FrameBatch.concat(out + [d.flush()], 7)
+        assert np.array_equal(fb.valid, whole[2])
+        assert np.array_equal(np.nan_to_num(fb.pos_in), np.nan_to_num(whole[0]))
+        assert np.array_equal(fb.byte_offsets, whole[4])
+        assert d.counters == whole[3]
+
+
+def test_frame_finishes_when_last_bird_arrives():
+    pos, q = _frames(F=2)
+    data = fob.encode_frames(pos, q)
+    d = fob.Decoder()
+    assert d.feed(data[:105]).frames == 1        # no need to wait for the next frame
+    assert d.feed(data[105:200]).frames == 0
+    assert d.feed(data[200:]).frames == 1
+    assert d.flush().frames == 0
+
+
+def test_custom_addresses():
+    pos, q = _frames(F=4, S=2)
+    data = fob.encode_frames(pos, q, addresses=[2, 5])
+    _, _, valid, _, _ = fob.decode_bytes(data, birds=2, addresses=[2, 5])
+    assert valid.shape == (4, 2) and valid.all()
+    _, _, valid, c, _ = fob.decode_bytes(data, birds=2)   # addresses 1, 2: 5 is rejected
+    assert c["rejected_records"] == 4
+
+
+def test_shared_capture_dropout_matches_json(shared):
+    import json
+    cap = shared("data", "captures")
+    for f in sorted(cap.glob("*.fob")):
+        meta = json.loads(f.with_suffix(".json").read_text())
+        _, _, valid, c, _ = fob.decode_bytes(f.read_bytes(), meta["birds"], meta["full_scale_in"])
+        assert valid.shape[0] == meta["frames"], f.name
+        for frame, bird, length in meta["dropouts"]:
+            assert not valid[frame:frame + length, bird].any(), f.name
+        # the rest is lost only to corrupted bytes (at most 2 records each)
+        assert (~valid).sum() - sum(d[2] for d in meta["dropouts"]) <= 2 * meta["corrupted_bytes"]
+
+
+def test_bad_shapes_raise():
+    with pytest.raises(ValueError, match="shape"):
+        fob.encode_frames(np.zeros((2, 3)), np.zeros((2, 3, 4)))
