@@ -1,0 +1,577 @@
+"""The `.m7` take log: append-only, crash-safe, self-describing (docs/log-format.md).
+
+Layout (all integers little-endian):
+
+    magic   8 bytes  b"\\x89M7LOG\\r\\n"
+    record  tag (1 byte) | length u32 | payload (length bytes) | crc32 u32
+            the CRC covers tag, length and payload.
+
+Records:
+  * ``H`` header, first and once: UTF-8 JSON (see `make_header`);
+  * ``D`` data chunk: f64 host monotonic time of the read (s), then the raw
+    bytes exactly as read from the port;
+  * ``M`` marker: f64 host monotonic time, then UTF-8 JSON {"kind", "text"};
+    kinds: calibration, note, gap, reconnect;
+  * ``E`` end (clean close only): UTF-8 JSON summary.
+
+A reader recovers every complete record. A torn tail (a record cut short by a
+crash, or a bad CRC on the last record / records followed by zero fill from a
+power loss) is reported in the stats, never fatal. A bad record with valid
+records after it, a bad header, a newer format version, or a file that does
+not start with the magic raise `DataError`.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import errno
+import json
+import os
+import struct
+import sys
+import time
+import zlib
+from typing import BinaryIO, Iterable, Iterator
+
+import numpy as np
+
+from . import __version__, fob
+from . import quat as Q
+from .errors import DataError, OutputError
+from .fileio import _describe_oserror, atomic_output, check_input_path, check_output_path
+from .streams import INCH, SITES, SensorStreams
+
+FORMAT_VERSION = 1
+MAGIC = b"\x89M7LOG\r\n"
+TAG_HEADER, TAG_DATA, TAG_MARKER, TAG_END = b"H", b"D", b"M", b"E"
+_TAGS = {TAG_HEADER, TAG_DATA, TAG_MARKER, TAG_END}
+_PRE = struct.Struct("<cI")
+_CRC = struct.Struct("<I")
+_F64 = struct.Struct("<d")
+MAX_RECORD = 64 << 20
+MARKER_KINDS = ("calibration", "note", "gap", "reconnect")
+QUAT_CONVENTIONS = ("conjugate-scalar-first", "scalar-first")
+SYNC_INTERVAL_S = 0.5
+
+_DEVICE_KEYS = ("model", "model_id", "port", "baud", "birds", "addresses", "sites",
+                "record_format", "record_bytes", "full_scale_in", "hemisphere",
+                "quaternion_convention", "rate_hz")
+
+
+def utc_now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def make_header(header: dict | None = None, **kw) -> dict:
+    """A complete header from a partial one (missing fields get defaults).
+
+    Device settings may be given flat (``birds=7, sites=[...]``) or under
+    ``"device"``; ``"map"`` is accepted for ``sites``. Take metadata goes
+    under ``"take"``.
+    """
+    h = dict(header or {})
+    h.update(kw)
+    dev = dict(h.get("device") or {})
+    if "map" in h and "sites" not in h:
+        h["sites"] = h.pop("map")
+    for k in _DEVICE_KEYS:
+        if k in h:
+            dev.setdefault(k, h.pop(k))
+    birds = int(dev.get("birds", len(dev.get("sites", SITES))))
+    dev.setdefault("model", "Ascension Flock of Birds")
+    dev.setdefault("port", None)
+    dev.setdefault("baud", 115200)
+    dev["birds"] = birds
+    dev.setdefault("addresses", list(range(1, birds + 1)))
+    dev.setdefault("sites", list(SITES[:birds]) if birds <= len(SITES) else
+                   [f"bird{i}" for i in range(1, birds + 1)])
+    dev["sites"] = list(dev["sites"])
+    dev.setdefault("record_format", "POSITION/QUATERNION group mode")
+    dev.setdefault("record_bytes", fob.RECORD_BYTES)
+    dev.setdefault("full_scale_in", 144.0)
+    dev.setdefault("hemisphere", "forward")
+    dev.setdefault("quaternion_convention", "conjugate-scalar-first")
+    dev.setdefault("rate_hz", None)
+    h["device"] = dev
+    h.setdefault("format", "mocap7-log")
+    h["format_version"] = FORMAT_VERSION
+    h.setdefault("tool", "mocap7")
+    h.setdefault("tool_version", __version__)
+    h.setdefault("start_utc", utc_now())
+    h.setdefault("take", {})
+    h.setdefault("source", "record")
+    return h
+
+
+def validate_header(h: dict, where: str = "log") -> dict:
+    """Check a header read from a file; raise DataError with one line."""
+    if not isinstance(h, dict) or h.get("format") != "mocap7-log":
+        raise DataError(f"{where}: not a mocap7 log (header has no 'format: mocap7-log')")
+    v = h.get("format_version")
+    if not isinstance(v, int):
+        raise DataError(f"{where}: garbled log header (no format version)")
+    if v > FORMAT_VERSION:
+        raise DataError(f"{where}: log format version {v} is newer than this mocap7 "
+                        f"reads ({FORMAT_VERSION}); upgrade mocap7")
+    dev = h.get("device")
+    if not isinstance(dev, dict) or not isinstance(dev.get("birds"), int) or dev["birds"] < 1:
+        raise DataError(f"{where}: garbled log header (no device birds)")
+    if dev.get("quaternion_convention") not in QUAT_CONVENTIONS:
+        raise DataError(f"{where}: unknown quaternion convention {dev.get('quaternion_convention')!r}")
+    if len(dev.get("sites", [])) != dev["birds"] or len(dev.get("addresses", [])) != dev["birds"]:
+        raise DataError(f"{where}: garbled log header ({dev['birds']} birds but "
+                        f"{len(dev.get('sites', []))} sites)")
+    return h
+
+
+def _record(tag: bytes, payload: bytes) -> bytes:
+    pre = _PRE.pack(tag, len(payload))
+    return pre + payload + _CRC.pack(zlib.crc32(payload, zlib.crc32(pre)))
+
+
+# ---------------------------------------------------------------- writer
+class LogWriter:
+    """Append-only, crash-safe log writer.
+
+    target : a path, "-" (stdout) or a binary file object.
+    header : dict, completed by `make_header`.
+    force : overwrite an existing file (else OutputError, before anything is written).
+    Every record goes to the OS in one write(); the file is fsync'ed at least
+    every 0.5 s (`sync_if_due`, called by every write and by the recorder's loop).
+    """
+
+    def __init__(self, target: "str | BinaryIO", header: dict, force: bool = False):
+        self.header = make_header(header)
+        self.path = None
+        self._own = False
+        self._file = None
+        self.chunks = 0
+        self.bytes = 0
+        self.markers = 0
+        self._last_sync = time.monotonic()
+        self.closed = False
+        if isinstance(target, str) and target != "-":
+            check_output_path(target, force=force)
+            flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | (os.O_TRUNC if force else os.O_EXCL)
+            try:
+                self._fd = os.open(target, flags, 0o644)
+            except FileExistsError:
+                raise OutputError(f"{target}: exists (use --force to overwrite)") from None
+            except OSError as e:
+                raise OutputError(f"{target}: cannot write ({_describe_oserror(e)})") from None
+            self.path = target
+            self._own = True
+        elif target == "-":
+            self._fd = sys.stdout.buffer.fileno() if hasattr(sys.stdout, "buffer") else 1
+            sys.stdout.flush()
+        else:
+            self._file = target
+            try:
+                self._fd = target.fileno()
+                target.flush()
+            except (AttributeError, OSError, ValueError):
+                self._fd = None
+        self._write(MAGIC + _record(TAG_HEADER, json.dumps(self.header, sort_keys=True).encode()))
+        self.sync()
+
+    def _write(self, b: bytes) -> None:
+        try:
+            if self._fd is None:
+                self._file.write(b)
+                return
+            view = memoryview(b)
+            while view:
+                n = os.write(self._fd, view)
+                view = view[n:]
+        except BrokenPipeError:
+            raise OutputError("stdout: broken pipe") from None
+        except OSError as e:
+            raise OutputError(f"{self.path or 'output'}: cannot write ({_describe_oserror(e)})") from None
+
+    def sync(self) -> None:
+        """Flush to the disk now (fsync; a pipe or tty is just flushed)."""
+        self._last_sync = time.monotonic()
+        if self._fd is None:
+            self._file.flush()
+            return
+        try:
+            os.fsync(self._fd)
+        except OSError as e:
+            if e.errno not in (errno.EINVAL, errno.EROFS, errno.ENOTSUP, errno.EBADF):
+                raise OutputError(f"{self.path or 'output'}: cannot write ({_describe_oserror(e)})") from None
+
+    def sync_if_due(self) -> None:
+        if time.monotonic() - self._last_sync >= SYNC_INTERVAL_S * 0.8:
+            self.sync()
+
+    def write_chunk(self, t_mono: float, data: bytes) -> None:
+        """Append raw bytes exactly as read, stamped with the host monotonic time (s) of the read."""
+        if not data:
+            return
+        self._write(_record(TAG_DATA, _F64.pack(float(t_mono)) + bytes(data)))
+        self.chunks += 1
+        self.bytes += len(data)
+        self.sync_if_due()
+
+    def marker(self, t_mono: float, kind: str, text: str = "") -> None:
+        """Append a marker (kind: calibration, note, gap, reconnect) at host monotonic time t_mono."""
+        if kind not in MARKER_KINDS:
+            raise ValueError(f"marker kind must be one of {MARKER_KINDS}, got {kind!r}")
+        payload = json.dumps({"kind": kind, "text": str(text)}).encode()
+        self._write(_record(TAG_MARKER, _F64.pack(float(t_mono)) + payload))
+        self.markers += 1
+        self.sync_if_due()
+
+    def close(self, summary: dict | None = None) -> None:
+        """Write the end record (summary JSON), sync and close."""
+        if self.closed:
+            return
+        s = {"end_utc": utc_now(), "chunks": self.chunks, "bytes": self.bytes, "markers": self.markers}
+        s.update(summary or {})
+        try:
+            self._write(_record(TAG_END, json.dumps(s, sort_keys=True, default=str).encode()))
+            self.sync()
+        finally:
+            self.closed = True
+            if self._own:
+                os.close(self._fd)
+
+    def abort(self) -> None:
+        """Close without an end record and delete the file if this writer created it."""
+        if self.closed:
+            return
+        self.closed = True
+        if self._own:
+            os.close(self._fd)
+            try:
+                os.unlink(self.path)
+            except OSError:
+                pass
+
+
+def write_synthetic(path, header: dict, data: bytes, rate_hz: float, markers: Iterable = (),
+                    force: bool = False, frame_bytes: int | None = None) -> dict:
+    """Wrap a raw byte capture into a log (atomically), one chunk per frame.
+
+    data : the raw device byte stream; rate_hz : frames per second.
+    frame_bytes : None -> frames found by decoding (`fob.decode_bytes`); an
+        int -> fixed-size chunks of that many bytes.
+    Chunk i is stamped i / rate_hz seconds.
+    markers : iterable of (time_s, kind, text) with time_s from the take start
+        (frame i is at i / rate_hz).
+    Returns the completed header.
+    """
+    rate_hz = float(rate_hz)
+    if not rate_hz > 0:
+        raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+    h = make_header(header)
+    h["device"]["rate_hz"] = rate_hz
+    if h.get("source") == "record":
+        h["source"] = "synthetic"
+    dev = h["device"]
+    if frame_bytes is None:
+        _, _, _, _, offs = fob.decode_bytes(data, dev["birds"], dev["full_scale_in"], dev["addresses"])
+        cuts = offs[1:] if offs.size else np.empty(0, np.int64)
+    else:
+        cuts = np.arange(int(frame_bytes), len(data), int(frame_bytes))
+    bounds = np.concatenate([[0], cuts, [len(data)]]).astype(np.int64)
+    stamps = np.arange(bounds.size - 1) / rate_hz
+    mk = sorted((float(t), k, s) for (t, k, s) in markers)
+    with atomic_output(path, force=force) as f:
+        w = LogWriter(f, h)
+        w._last_sync = float("inf")          # one fsync at the end (atomic_output does it)
+        m = 0
+        for i in range(bounds.size - 1):
+            while m < len(mk) and mk[m][0] <= stamps[i]:
+                w.marker(mk[m][0], mk[m][1], mk[m][2])
+                m += 1
+            if bounds[i + 1] > bounds[i]:
+                w.write_chunk(float(stamps[i]), data[bounds[i]:bounds[i + 1]])
+        for t, k, s in mk[m:]:
+            w.marker(t, k, s)
+        w._last_sync = float("inf")
+        w.close({"source": h["source"]})
+    return h
+
+
+# ---------------------------------------------------------------- reader
+class _Scanner:
+    """Reads records of a log one by one from a binary stream, bounded memory."""
+
+    def __init__(self, f: BinaryIO, where: str):
+        self.f = f
+        self.where = where
+        self.buf = b""
+        self.pos = 0            # file offset of buf[0]
+        self.eof = False
+        self.torn_bytes = 0
+        self.torn_reason = ""
+        self.end = None
+
+    def _fill(self, n: int) -> bool:
+        while len(self.buf) < n and not self.eof:
+            b = self.f.read(max(1 << 20, n - len(self.buf)))
+            if not b:
+                self.eof = True
+            self.buf += b
+        return len(self.buf) >= n
+
+    def _rest_is_zero(self, start: int) -> bool:
+        if any(self.buf[start:]):
+            return False
+        while not self.eof:
+            b = self.f.read(1 << 20)
+            if not b:
+                self.eof = True
+            elif any(b):
+                return False
+        return True
+
+    def _torn(self, reason: str) -> None:
+        n = len(self.buf)
+        while not self.eof:
+            b = self.f.read(1 << 20)
+            if not b:
+                self.eof = True
+            n += len(b)
+        self.torn_bytes = n
+        self.torn_reason = reason
+        self.buf = b""
+
+    def header(self) -> dict:
+        if not self._fill(len(MAGIC)) or self.buf[:len(MAGIC)] != MAGIC:
+            if not self.buf:
+                raise DataError(f"{self.where}: not a mocap7 log (empty file)")
+            if self.buf[:len(MAGIC)] == MAGIC[:len(self.buf)]:
+                raise DataError(f"{self.where}: truncated log (no complete header)")
+            raise DataError(f"{self.where}: not a mocap7 log (bad magic bytes)")
+        self.buf = self.buf[len(MAGIC):]
+        self.pos = len(MAGIC)
+        rec = self.next(header=True)
+        if rec is None or rec[0] != TAG_HEADER:
+            if self.torn_bytes or rec is None:
+                raise DataError(f"{self.where}: truncated log (no complete header)")
+            raise DataError(f"{self.where}: garbled log (first record is not a header)")
+        try:
+            h = json.loads(rec[1].decode())
+        except (UnicodeDecodeError, ValueError):
+            raise DataError(f"{self.where}: garbled log header (bad JSON)") from None
+        return validate_header(h, self.where)
+
+    def next(self, header: bool = False):
+        """(tag, payload) of the next complete record, or None at the end / torn tail."""
+        if not self._fill(_PRE.size):
+            if self.buf:
+                self._torn("record prefix cut short")
+            return None
+        tag, n = _PRE.unpack_from(self.buf, 0)
+        if tag not in _TAGS or n > MAX_RECORD:
+            if self._rest_is_zero(0):
+                self._torn("zero fill")
+                return None
+            if header:
+                raise DataError(f"{self.where}: garbled log header")
+            raise DataError(f"{self.where}: garbled log (bad record at byte {self.pos})")
+        total = _PRE.size + n + _CRC.size
+        if not self._fill(total):
+            self._torn("last record cut short")
+            return None
+        (crc,) = _CRC.unpack_from(self.buf, _PRE.size + n)
+        if zlib.crc32(memoryview(self.buf)[:_PRE.size + n]) != crc:
+            if header:
+                raise DataError(f"{self.where}: garbled log header (checksum mismatch)")
+            self._fill(total + _PRE.size)
+            if len(self.buf) == total or self._rest_is_zero(total):
+                self._torn("checksum mismatch on the last record")
+                return None
+            raise DataError(f"{self.where}: garbled log (checksum mismatch in the record at byte {self.pos})")
+        payload = bytes(self.buf[_PRE.size:_PRE.size + n])
+        self.buf = self.buf[total:]
+        self.pos += total
+        return tag, payload
+
+
+def _open_input(path: str):
+    if path == "-":
+        return sys.stdin.buffer, "stdin"
+    check_input_path(path, "log")
+    try:
+        return open(path, "rb"), path
+    except OSError as e:
+        raise DataError(f"{path}: cannot read ({_describe_oserror(e)})") from None
+
+
+def read_header(path: str) -> dict:
+    """The header of a log (validated); DataError when `path` is not a readable log."""
+    f, where = _open_input(path)
+    try:
+        return _Scanner(f, where).header()
+    finally:
+        if f is not sys.stdin.buffer:
+            f.close()
+
+
+class _Assembler:
+    """Turns log records into SensorStreams blocks (decoder + host timing)."""
+
+    def __init__(self, header: dict, conjugate):
+        dev = header["device"]
+        self.h = header
+        self.S = dev["birds"]
+        self.fs = float(dev["full_scale_in"])
+        conv = dev["quaternion_convention"]
+        self.conjugate = (conv == "conjugate-scalar-first") if conjugate is None else bool(conjugate)
+        self.dec = fob.Decoder(self.S, self.fs, dev["addresses"])
+        self.byte_time = 10.0 / float(dev.get("baud") or 115200)
+        self.rate = float(dev.get("rate_hz") or 0.0)
+        self.chunk_end: list[int] = []
+        self.chunk_t: list[float] = []
+        self.pending = bytearray()
+        self.origin = None
+        self.frames_out = 0
+        self.last_t = -np.inf
+        self.markers_t: list[tuple[float, str, str]] = []
+        self.n_chunks = 0
+        self.end = None
+        self.sites = tuple(dev["sites"])
+
+    def data(self, t: float, b: bytes) -> None:
+        self.pending += b
+        self.chunk_end.append(self.dec.offset + len(self.pending))
+        self.chunk_t.append(t)
+        self.n_chunks += 1
+
+    def decode(self, final: bool = False):
+        fb = self.dec.feed(bytes(self.pending))
+        self.pending = bytearray()
+        if final:
+            fb = fob.FrameBatch.concat([fb, self.dec.flush()], self.S)
+        ce = np.asarray(self.chunk_end, np.int64)
+        ct = np.asarray(self.chunk_t, np.float64)
+        if fb.frames:
+            c = np.searchsorted(ce, fb.end_offsets, side="left")
+            c = np.minimum(c, ce.size - 1)
+            t = ct[c] - (ce[c] - fb.end_offsets) * self.byte_time
+            prev = np.where(c > 0, ct[np.maximum(c - 1, 0)], -np.inf)
+            t = np.maximum(t, prev)
+            t = np.maximum.accumulate(np.maximum(t, self.last_t))
+            self.last_t = float(t[-1])
+        else:
+            t = np.empty(0)
+        # forget chunks no future frame can end in
+        keep = np.searchsorted(ce, self.dec.oldest_needed_offset, side="left")
+        keep = max(0, min(int(keep), ce.size - 1))
+        self.chunk_end = self.chunk_end[keep:]
+        self.chunk_t = self.chunk_t[keep:]
+        return fb, t
+
+    def block(self, fb, t, final=False) -> SensorStreams:
+        if self.origin is None and t.size:
+            self.origin = float(t[0])
+        if self.origin is None and final:
+            self.origin = self.chunk_t[0] if self.chunk_t else 0.0
+        org = self.origin if self.origin is not None else 0.0
+        tr = t - org
+        pos = fb.pos_in * INCH
+        qd = fb.q_device
+        qs = Q.conj(qd) if self.conjugate else qd.copy()
+        qs = Q.normalize(qs)
+        # markers that fall in this block (or, at the end, all that remain)
+        mk = []
+        rest = []
+        for (tm, k, s) in self.markers_t:
+            rel = tm - org
+            if tr.size and rel <= tr[-1]:
+                mk.append((self.frames_out + int(np.searchsorted(tr, rel, side="left")), k, s))
+            elif final:
+                mk.append((self.frames_out + tr.size, k, s))
+            else:
+                rest.append((tm, k, s))
+        self.markers_t = rest
+        self.frames_out += tr.size
+        meta = dict(self.h)
+        meta["log_stats"] = self.stats()
+        return SensorStreams(tr, pos, qs, fb.valid.copy(), self.sites,
+                             self.rate or 30.0, self.fs * INCH, mk, meta)
+
+    def stats(self) -> dict:
+        c = dict(self.dec.counters)
+        c["missing_records"] = list(c["missing_records"])
+        c["chunks"] = self.n_chunks
+        return c
+
+
+def iter_streams(path: str, block_frames: int = 100_000, conjugate=None) -> Iterator[SensorStreams]:
+    """Stream a log as SensorStreams blocks of about `block_frames` frames (bounded memory).
+
+    Marker frame indices are global (from the start of the take). The last
+    block's ``meta["log_stats"]`` holds the final decoder counters plus
+    ``torn_bytes`` / ``torn_reason`` and ``clean_close``. Always yields at
+    least one (possibly empty) block.
+    """
+    f, where = _open_input(path)
+    try:
+        sc = _Scanner(f, where)
+        h = sc.header()
+        asm = _Assembler(h, conjugate)
+        dev = h["device"]
+        est = max(1, int(block_frames)) * fob.RECORD_BYTES * dev["birds"]
+        while True:
+            rec = sc.next()
+            if rec is None:
+                break
+            tag, payload = rec
+            if tag == TAG_DATA:
+                if len(payload) < 8:
+                    raise DataError(f"{where}: garbled log (short data chunk)")
+                (t,) = _F64.unpack_from(payload)
+                asm.data(t, payload[8:])
+                if len(asm.pending) >= est:
+                    fb, t = asm.decode()
+                    if fb.frames:
+                        yield asm.block(fb, t)
+            elif tag == TAG_MARKER:
+                try:
+                    (t,) = _F64.unpack_from(payload)
+                    m = json.loads(payload[8:].decode())
+                    asm.markers_t.append((t, str(m["kind"]), str(m.get("text", ""))))
+                except (struct.error, ValueError, KeyError, UnicodeDecodeError):
+                    raise DataError(f"{where}: garbled log (bad marker record)") from None
+            elif tag == TAG_END:
+                try:
+                    asm.end = json.loads(payload.decode())
+                except ValueError:
+                    asm.end = {}
+            elif tag == TAG_HEADER:
+                raise DataError(f"{where}: garbled log (second header at byte {sc.pos})")
+        fb, t = asm.decode(final=True)
+        blk = asm.block(fb, t, final=True)
+        st = blk.meta["log_stats"]
+        st["torn_bytes"] = sc.torn_bytes
+        st["torn_reason"] = sc.torn_reason
+        st["clean_close"] = asm.end is not None
+        st["end"] = asm.end
+        yield blk
+    finally:
+        if f is not sys.stdin.buffer:
+            f.close()
+
+
+def concat_streams(blocks: list[SensorStreams]) -> SensorStreams:
+    """Join consecutive blocks of one take (markers are already global)."""
+    last = blocks[-1]
+    if len(blocks) == 1:
+        return last
+    cat = lambda k: np.concatenate([getattr(b, k) for b in blocks])  # noqa: E731
+    mk = [m for b in blocks for m in b.markers]
+    return SensorStreams(cat("t"), cat("pos"), cat("quat"), cat("valid"), last.sites,
+                         last.rate_hz, last.full_scale_m, mk, last.meta)
+
+
+def read_streams(path: str, conjugate=None) -> SensorStreams:
+    """The whole take as SensorStreams (see mocap7/streams.py for the conventions).
+
+    path : a log, "-" = stdin. conjugate : None -> per the header's
+    quaternion convention; True/False to override. ``meta`` is the header
+    plus ``meta["log_stats"]`` (decoder counters, chunks, torn tail).
+    """
+    return concat_streams(list(iter_streams(path, block_frames=1 << 40, conjugate=conjugate)))

@@ -1,0 +1,203 @@
+"""The .m7 log: writer, synthetic wrap, reader (whole and streaming), torn tails, bad files."""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from mocap7 import fob, m7log
+from mocap7 import quat as Q
+from mocap7.errors import DataError, OutputError
+from mocap7.streams import INCH
+
+
+def _capture(F=90, S=7, seed=0):
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(-60, 60, (F, S, 3))
+    q = Q.normalize(rng.normal(size=(F, S, 4)))
+    return pos, q, fob.encode_frames(pos, q)
+
+
+def test_synthetic_round_trip_units_conjugate_and_timing(tmp_path):
+    pos, q_dev, data = _capture()
+    p = str(tmp_path / "t.m7")
+    m7log.write_synthetic(p, {"take": {"actor": "a"}}, data, 30.0,
+                          markers=[(0.0, "calibration", "T-pose"), (1.0, "note", "mid")])
+    s = m7log.read_streams(p)
+    assert s.frames == 90 and s.valid.all()
+    assert s.t == pytest.approx(np.arange(90) / 30.0)
+    assert s.rate_hz == 30.0 and s.full_scale_m == pytest.approx(144 * INCH)
+    assert np.abs(s.pos - pos * INCH).max() < 144 * INCH / 32768 * 2
+    # the device sends the conjugate; the stream holds the sensor orientation
+    d = Q.angle_between(s.quat, Q.conj(q_dev))
+    assert d.max() < 1e-3
+    assert s.markers == [(0, "calibration", "T-pose"), (30, "note", "mid")]
+    assert s.meta["take"] == {"actor": "a"}
+    assert s.meta["device"]["quaternion_convention"] == "conjugate-scalar-first"
+    assert s.meta["log_stats"]["clean_close"] and s.meta["log_stats"]["torn_bytes"] == 0
+    raw = m7log.read_streams(p, conjugate=False)
+    assert Q.angle_between(raw.quat, q_dev).max() < 1e-3
+
+
+def test_header_fields(tmp_path):
+    _, _, data = _capture(F=3)
+    p = str(tmp_path / "t.m7")
+    m7log.write_synthetic(p, {"birds": 7, "map": list("abcdefg"), "full_scale_in": 72.0}, data, 100.0)
+    h = m7log.read_header(p)
+    assert h["format_version"] == m7log.FORMAT_VERSION
+    assert h["tool"] == "mocap7" and h["tool_version"]
+    assert h["start_utc"].endswith("Z")
+    dev = h["device"]
+    assert dev["sites"] == list("abcdefg") and dev["full_scale_in"] == 72.0
+    assert dev["rate_hz"] == 100.0 and dev["quaternion_convention"] == "conjugate-scalar-first"
+    assert dev["record_format"].startswith("POSITION/QUATERNION")
+
+
+def test_writer_chunks_markers_and_streaming_blocks(tmp_path):
+    pos, q, data = _capture(F=300)
+    p = str(tmp_path / "w.m7")
+    w = m7log.LogWriter(p, {"rate_hz": 100.0})
+    rng = np.random.default_rng(1)
+    cuts = np.sort(rng.choice(np.arange(1, len(data)), 120, replace=False))
+    t = 1000.0
+    for i, part in enumerate(np.split(np.frombuffer(data, np.uint8), cuts)):
+        t += len(part) * 10 / 115200
+        w.write_chunk(t, part.tobytes())
+        if i == 60:
+            w.marker(t, "calibration")
+    w.close()
+    whole = m7log.read_streams(p)
+    assert whole.frames == 300 and whole.valid.all()
+    assert np.all(np.diff(whole.t) >= 0)
+    # byte-time interpolation inside chunks: frames are 105 bytes apart at 115200 baud
+    assert np.median(np.diff(whole.t)) == pytest.approx(105 * 10 / 115200, rel=1e-6)
+    blocks = list(m7log.iter_streams(p, block_frames=40))
+    assert len(blocks) > 3
+    cat = m7log.concat_streams(blocks)
+    assert np.array_equal(cat.valid, whole.valid)
+    assert np.allclose(cat.t, whole.t)
+    assert np.allclose(cat.pos, whole.pos)
+    assert cat.markers == whole.markers and len(whole.markers) == 1
+
+
+def test_existing_output_is_not_overwritten(tmp_path):
+    p = tmp_path / "t.m7"
+    p.write_bytes(b"precious")
+    with pytest.raises(OutputError, match="exists"):
+        m7log.LogWriter(str(p), {})
+    with pytest.raises(OutputError, match="exists"):
+        m7log.write_synthetic(str(p), {}, b"", 30.0)
+    assert p.read_bytes() == b"precious"
+    m7log.write_synthetic(str(p), {}, _capture(F=2)[2], 30.0, force=True)
+    assert m7log.read_streams(str(p)).frames == 2
+
+
+def test_unwritable_directory(tmp_path):
+    with pytest.raises(OutputError, match="does not exist"):
+        m7log.LogWriter(str(tmp_path / "nope" / "t.m7"), {})
+
+
+def _good_log(tmp_path, F=30):
+    p = str(tmp_path / "g.m7")
+    m7log.write_synthetic(p, {}, _capture(F=F)[2], 30.0)
+    return p, open(p, "rb").read()
+
+
+def _record_starts(path):
+    import io
+    sc = m7log._Scanner(io.BytesIO(open(path, "rb").read()), path)
+    sc.header()
+    starts = [sc.pos]
+    while sc.next() is not None:
+        starts.append(sc.pos)
+    return starts
+
+
+@pytest.mark.parametrize("cut", [1, 7, 20, 100])
+def test_torn_tail_is_reported_never_fatal(tmp_path, cut):
+    p, raw = _good_log(tmp_path)
+    starts = _record_starts(p)          # ..., start of the end record, EOF
+    last_chunk_end = starts[-2]
+    torn = tmp_path / "torn.m7"
+    torn.write_bytes(raw[:last_chunk_end - cut])   # a crash inside the last chunk
+    s = m7log.read_streams(str(torn))
+    st = s.meta["log_stats"]
+    assert st["torn_bytes"] > 0 and not st["clean_close"]
+    assert s.frames == 29     # every complete chunk is there, the torn one is not
+
+
+def test_zero_filled_tail_after_power_loss(tmp_path):
+    p, raw = _good_log(tmp_path)
+    f = tmp_path / "z.m7"
+    f.write_bytes(raw + bytes(4096))
+    s = m7log.read_streams(str(f))
+    assert s.frames == 30 and s.meta["log_stats"]["torn_bytes"] == 4096
+
+
+def test_garbled_middle_chunk_is_an_error(tmp_path):
+    p, raw = _good_log(tmp_path)
+    b = bytearray(raw)
+    b[len(raw) // 2] ^= 0x01
+    f = tmp_path / "bad.m7"
+    f.write_bytes(bytes(b))
+    with pytest.raises(DataError, match="garbled log"):
+        m7log.read_streams(str(f))
+
+
+@pytest.mark.parametrize("content,msg", [
+    (b"", "empty file"),
+    (b"BVH HIERARCHY\nROOT Hips\n", "not a mocap7 log"),
+    (m7log.MAGIC[:5], "truncated log"),
+    (m7log.MAGIC + b"H\x10\x00", "truncated log"),
+])
+def test_not_a_log(tmp_path, content, msg):
+    f = tmp_path / "x.m7"
+    f.write_bytes(content)
+    with pytest.raises(DataError, match=msg):
+        m7log.read_streams(str(f))
+
+
+def test_header_truncated_inside(tmp_path):
+    p, raw = _good_log(tmp_path)
+    f = tmp_path / "h.m7"
+    f.write_bytes(raw[:40])
+    with pytest.raises(DataError, match="truncated log"):
+        m7log.read_header(str(f))
+
+
+def test_newer_format_version_is_refused(tmp_path):
+    h = m7log.make_header({})
+    h["format_version"] = m7log.FORMAT_VERSION + 1
+    f = tmp_path / "new.m7"
+    f.write_bytes(m7log.MAGIC + m7log._record(b"H", json.dumps(h).encode()))
+    with pytest.raises(DataError, match="newer than this mocap7"):
+        m7log.read_header(str(f))
+
+
+def test_missing_log(tmp_path):
+    with pytest.raises(DataError, match="no such log"):
+        m7log.read_streams(str(tmp_path / "none.m7"))
+
+
+def test_writer_to_file_object_and_abort(tmp_path):
+    import io
+    bio = io.BytesIO()
+    w = m7log.LogWriter(bio, {})
+    w.write_chunk(1.0, _capture(F=1)[2])
+    w.close()
+    f = tmp_path / "b.m7"
+    f.write_bytes(bio.getvalue())
+    assert m7log.read_streams(str(f)).frames == 1
+    p = str(tmp_path / "a.m7")
+    w = m7log.LogWriter(p, {})
+    w.abort()
+    assert not os.path.exists(p)
+
+
+def test_bad_marker_kind(tmp_path):
+    w = m7log.LogWriter(str(tmp_path / "m.m7"), {})
+    with pytest.raises(ValueError, match="marker kind"):
+        w.marker(0.0, "party")
+    w.close()
