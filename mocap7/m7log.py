@@ -290,7 +290,20 @@ def write_synthetic(path, header: dict, data: bytes, rate_hz: float, markers: It
             w.marker(t, k, s)
         w._last_sync = float("inf")
         w.close({"source": h["source"]})
+    _chmod_default(path)
     return h
+
+
+def _chmod_default(path) -> None:
+    """Give an atomically written file the usual permissions (0666 & ~umask)."""
+    if path == "-" or not isinstance(path, (str, os.PathLike)):
+        return
+    um = os.umask(0)
+    os.umask(um)
+    try:
+        os.chmod(path, 0o666 & ~um)
+    except OSError:
+        pass
 
 
 # ---------------------------------------------------------------- reader

@@ -1,0 +1,40 @@
+"""`mocap7 info TAKE.m7 [--json]`: what is in a log and how good it is."""
+from __future__ import annotations
+
+import json
+
+import click
+
+from .common import domain_errors, say
+
+
+@click.command("info")
+@click.argument("take", metavar="TAKE.m7")
+@click.option("--json", "as_json", is_flag=True,
+              help="One JSON object on stdout (frames, rate_hz, birds, duration_s, missing_records, "
+                   "resyncs, markers, valid_fraction, dropouts, suspected_spikes, hemisphere_flips, "
+                   "bytes_discarded, gaps, ...).")
+@domain_errors
+def info_cmd(take: str, as_json: bool) -> None:
+    """Duration, measured rate, birds and sites, per-bird data quality (valid
+    fraction, dropouts, suspected spikes, hemisphere flips), resyncs, bytes
+    discarded, gaps and markers of a log ('-' = stdin).
+
+    \b
+    mocap7 info take01.m7
+    mocap7 info take01.m7 --json | jq .missing_records
+    """
+    from mocap7 import info, m7log
+
+    s = m7log.read_streams(take)
+    d = info.take_stats(s)
+    if d["torn_tail_bytes"]:
+        say(f"mocap7: warning: {take}: torn tail ({d['torn_tail_bytes']} bytes after the last "
+            f"complete chunk ignored)")
+    if as_json:
+        click.echo(json.dumps(d, sort_keys=True))
+    else:
+        click.echo(info.format_stats(d))
+
+
+COMMANDS = [info_cmd]
