@@ -1,0 +1,204 @@
+"""Calibration: the world frame, the sensors' mounts on their bones, the
+actor's measures, from the T-pose hold and from the feet over the take.
+
+Conventions:
+  * input: cleaned `SensorStreams` (metres, transmitter frame, every sample
+    filled); a `Character` whose T-pose (`character.tpose`) is the pose the
+    actor holds at calibration;
+  * the world: Y up, floor at y = 0, actor facing +Z at calibration, left
+    hand towards +X, metres: ``p_world = rotate(R_wt, p_tx) + t_wt``,
+    ``q_world = R_wt * q_tx``;
+  * a mount: the sensor's rotation and offset on its bone:
+    ``q_bone = q_sensor_world * conj(mount_rot)`` and
+    ``p_joint = p_sensor_world - rotate(q_bone, mount_off)`` (mount_off in
+    metres in the bone's frame).
+Everything fitted here is a small, printable `Calibration` value.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import quat as Q
+from .errors import CalibrationError
+
+# sensor site -> character role of the bone it is strapped to
+SITE_BONE = {
+    "hip": "hips", "chest": "chest", "head": "head",
+    "left_hand": "left_hand", "right_hand": "right_hand",
+    "left_foot": "left_foot", "right_foot": "right_foot",
+}
+
+# Where each sensor is strapped (docs/hardware.md), as an offset from its
+# joint in the world T-pose frame (x: actor's left, y: up, z: forward), in
+# metres for a 1.75 m actor (scaled with the actor's height). These are
+# priors: the calibration only uses their mean to place the skeleton among
+# the sensors, the individual mounts are measured.
+SITE_PRIOR = {
+    "hip": (0.0, 0.04, -0.11),         # on the back of the pelvis, on the belt
+    "chest": (0.0, 0.10, 0.10),        # on the sternum
+    "head": (0.0, 0.11, -0.04),        # on top of the head, towards the back
+    "left_hand": (0.05, 0.03, 0.0),    # on the back of the hand
+    "right_hand": (-0.05, 0.03, 0.0),
+    "left_foot": (0.0, 0.06, 0.05),    # on the instep
+    "right_foot": (0.0, 0.06, 0.05),
+}
+
+
+@dataclass
+class Calibration:
+    window: tuple[int, int]
+    R_wt: np.ndarray                 # (4,) world-from-transmitter rotation
+    t_wt: np.ndarray                 # (3,) metres
+    mount_rot: np.ndarray            # (S, 4)
+    mount_off: np.ndarray            # (S, 3) metres, bone frame
+    sites: tuple[str, ...]
+    bones: list[int]                 # joint index per sensor
+    actor: dict = field(default_factory=dict)
+    ratios: dict = field(default_factory=dict)
+    up_source: str = "prior"
+    notes: list = field(default_factory=list)
+
+    def to_world(self, pos_tx: np.ndarray, quat_tx: np.ndarray):
+        return Q.rotate(self.R_wt, pos_tx) + self.t_wt, Q.mul(np.broadcast_to(self.R_wt, quat_tx.shape), quat_tx)
+
+    def as_dict(self) -> dict:
+        return {
+            "window_frames": [int(self.window[0]), int(self.window[1])],
+            "world_from_transmitter_wxyz": np.round(self.R_wt, 6).tolist(),
+            "world_translation_m": np.round(self.t_wt, 4).tolist(),
+            "up_source": self.up_source,
+            "tilt_deg": float(np.round(np.degrees(np.arccos(np.clip(-Q.rotate(Q.conj(self.R_wt), np.array([0, 1.0, 0]))[2], -1, 1))), 3)),
+            "mounts": {s: {"offset_m": np.round(self.mount_off[k], 4).tolist(),
+                           "rotation_wxyz": np.round(self.mount_rot[k], 5).tolist()}
+                       for k, s in enumerate(self.sites)},
+            "actor": {k: round(float(v), 4) for k, v in self.actor.items()},
+            "ratios": {k: round(float(v), 4) for k, v in self.ratios.items()},
+            "notes": list(self.notes),
+        }
+
+
+# ------------------------------------------------------------------ window
+
+def parse_window(spec: str, rate_hz: float, frames: int) -> tuple[int, int]:
+    """'START-END' in seconds -> frame range."""
+    try:
+        a, b = (float(x) for x in spec.split("-", 1))
+    except ValueError:
+        raise CalibrationError(f"--calibration {spec!r}: expected auto, marker or START-END in seconds (e.g. 0-2)") from None
+    if not (0 <= a < b):
+        raise CalibrationError(f"--calibration {spec!r}: START must be >= 0 and below END")
+    fa, fb = int(round(a * rate_hz)), int(round(b * rate_hz))
+    if fa >= frames:
+        raise CalibrationError(f"--calibration {spec!r}: starts after the take ends ({frames / rate_hz:.2f} s)")
+    return fa, min(fb, frames)
+
+
+def find_tpose(pos: np.ndarray, sites, rate_hz: float, min_s: float = 0.6) -> tuple[int, int] | None:
+    """Auto-detect a T-pose hold: all sensors still, hands spread wide at
+    about shoulder height, upright. pos: (F, S, 3) transmitter frame.
+    Returns the longest qualifying window (frames) or None."""
+    F = pos.shape[0]
+    if F < 3:
+        return None
+    lh, rh = sites.index("left_hand"), sites.index("right_hand")
+    hip, head = sites.index("hip"), sites.index("head")
+    feet = [sites.index("left_foot"), sites.index("right_foot")]
+    span = np.linalg.norm(pos[:, lh] - pos[:, rh], axis=-1)
+    height = np.linalg.norm(pos[:, head] - 0.5 * (pos[:, feet[0]] + pos[:, feet[1]]), axis=-1)
+    vel = np.linalg.norm(np.gradient(pos, axis=0), axis=-1) * rate_hz  # (F, S) m/s
+    still = np.max(vel, axis=1) < 0.08
+    # arms spread: span at least 80 % of the body height (a T-pose's span ~ height)
+    spread = span > 0.8 * height
+    # hands at the level of the chest line: hand-to-hand line roughly perpendicular to hip->head
+    ax = pos[:, head] - pos[:, hip]
+    hv = pos[:, lh] - pos[:, rh]
+    cosang = np.abs(np.sum(ax * hv, -1)) / np.maximum(np.linalg.norm(ax, axis=-1) * span, 1e-9)
+    level = cosang < 0.3
+    ok = still & spread & level
+    best, cur, start = None, 0, 0
+    for i in np.nonzero(np.diff(np.concatenate([[0], ok.astype(int), [0]])))[0].reshape(-1, 2):
+        a, b = int(i[0]), int(i[1])
+        if best is None or b - a > best[1] - best[0]:
+            best = (a, b)
+    if best is None or (best[1] - best[0]) < min_s * rate_hz:
+        return None
+    return best
+
+
+# ------------------------------------------------------------------ up / heading
+
+def _stances(pos: np.ndarray, quat: np.ndarray, rate_hz: float, v_max=0.12, w_max_deg=40.0, min_len=4):
+    """Still segments of one foot sensor: list of (a, b) frame ranges."""
+    v = np.linalg.norm(np.gradient(pos, axis=0), axis=-1) * rate_hz
+    dq = Q.angle_between(quat[1:], quat[:-1]) * rate_hz
+    w = np.degrees(np.concatenate([dq[:1], dq]))
+    still = (v < v_max) & (w < w_max_deg)
+    edges = np.diff(np.concatenate([[0], still.astype(int), [0]]))
+    a = np.nonzero(edges == 1)[0]
+    b = np.nonzero(edges == -1)[0]
+    return [(int(x), int(y)) for x, y in zip(a, b) if y - x >= min_len]
+
+
+def estimate_up(pos: np.ndarray, quat: np.ndarray, sites, window, rate_hz: float, notes: list):
+    """Up (transmitter frame) from the feet over the take, with the
+    transmitter's -Z as the prior (it stands roughly level, Z down).
+
+    Evidence: (1) a flat foot at two stances differs by a rotation about the
+    vertical, so the axes of the rotations between the feet's stance
+    orientations and their calibration orientation give up; (2) the stance
+    positions of each foot lie on the floor plane. Solved together as the
+    smallest eigenvector of a 3x3 quadratic form."""
+    u0 = np.array([0.0, 0.0, -1.0])
+    M = 1.0 * (np.eye(3) - np.outer(u0, u0))  # prior weight: ~1 rad^2 ... weak
+    prior_w = 1.0
+    M = prior_w * (np.eye(3) - np.outer(u0, u0))
+    n_rot, n_pos, spread = 0, 0, 0.0
+    for side in ("left_foot", "right_foot"):
+        k = sites.index(side)
+        a, b = window
+        qc = Q.normalize(np.mean(Q.unroll(quat[a:b, k]), axis=0))
+        segs = _stances(pos[:, k], quat[:, k], rate_hz)
+        pts = []
+        for (s0, s1) in segs:
+            m = (s0 + s1) // 2
+            lo, hi = max(s0, m - 3), min(s1, m + 4)
+            qs = Q.normalize(np.mean(Q.unroll(quat[lo:hi, k]), axis=0))
+            rel = Q.mul(qs, Q.conj(qc))  # rotation in the transmitter frame
+            rel = rel * np.sign(rel[0] if rel[0] != 0 else 1.0)
+            v = rel[1:]
+            ang = 2 * np.arcsin(min(np.linalg.norm(v), 1.0))
+            if ang > np.radians(8):
+                # weight grows with the angle (the axis is better defined)
+                w = 400.0 * min(ang, 1.0)
+                vh = v / np.linalg.norm(v)
+                M += w * (np.eye(3) - np.outer(vh, vh))
+                n_rot += 1
+            pts.append(np.median(pos[lo:hi, k], axis=0))
+        if len(pts) >= 3:
+            P = np.array(pts)
+            D = P - P.mean(axis=0)
+            # floor points: (d . up)^2 small; sigma ~ 1.5 cm
+            M += np.einsum("ni,nj->ij", D, D) / (0.015 ** 2) * 0.05
+            n_pos += len(pts)
+            spread = max(spread, float(np.sqrt(np.linalg.eigvalsh(np.cov(D.T))[-2])) if len(pts) > 2 else 0.0)
+    w_, V = np.linalg.eigh(M)
+    up = V[:, 0]
+    if up @ u0 < 0:
+        up = -up
+    src = "feet" if (n_rot or n_pos >= 6) else "prior"
+    notes.append(f"up from {n_rot} stance rotations and {n_pos} stance positions (spread {spread:.2f} m)")
+    return up / np.linalg.norm(up), src
+
+
+def world_frame(cal_pos: np.ndarray, sites, up: np.ndarray) -> np.ndarray:
+    """R_wt from up and the T-pose's left-right hand line. cal_pos: (S, 3)."""
+    lat = cal_pos[sites.index("left_hand")] - cal_pos[sites.index("right_hand")]
+    lat = lat - (lat @ up) * up
+    if np.linalg.norm(lat) < 0.3:
+        raise CalibrationError("calibration pose: the hands are not spread (is the actor in a T-pose?)")
+    x = lat / np.linalg.norm(lat)
+    z = np.cross(x, up)
+    M = np.stack([x, up, z])  # rows: world axes in transmitter coordinates
+    return Q.from_matrix(M)

@@ -1,0 +1,289 @@
+"""Cleaning sensor streams: the device clock, saturation, hemisphere flips,
+quaternion signs, spikes, gaps, smoothing.
+
+Input and output are `SensorStreams` (see streams.py: metres, transmitter
+frame, orientation (w, x, y, z) of the sensor in the transmitter frame).
+Every step counts what it did in a `CleanReport` (a plain dict).
+
+Documented choices (docs/solve.md):
+  * device clock: one decoded frame is one measurement period; a host-time
+    jump of more than 1.5 periods beyond the running clock inserts the lost
+    frames (as invalid) so the output stays on the uniform clock;
+  * saturation: a position component within 0.1 % of full scale is a
+    saturated sample, treated as missing;
+  * hemisphere: a sample whose dot product with the last good sample of the
+    same sensor is negative is on the other branch (the device reports -p);
+    the branch is carried by a running parity, and the absolute branch of
+    each sensor is chosen so the body is whole (every sensor near the hip);
+  * spikes: a sample further than `spike_m` (position) or `spike_deg`
+    (orientation) from the cubic prediction of its neighbours is removed;
+  * gaps: up to `max_fill_s` filled by a monotone cubic (PCHIP) on each
+    position coordinate and slerp on orientation; longer gaps are bridged
+    the same way (no snapping) and flagged in the report;
+  * smoothing: zero-phase Butterworth (order 2, forward-backward, so no lag)
+    at `smooth_hz` (default 6 Hz for positions, same for orientations), or off.
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+from scipy.interpolate import PchipInterpolator
+from scipy.signal import butter, sosfiltfilt
+
+from . import quat as Q
+from .streams import SensorStreams
+
+
+def uniform_clock(s: SensorStreams, report: dict, min_gap_s: float = 0.25) -> SensorStreams:
+    """Put frames on the device's uniform clock, inserting lost frames.
+
+    Consecutive frames normally sit one period apart (host stamps jitter, and
+    frames of one read chunk share a stamp); a host-time step longer than
+    max(min_gap_s, 3 periods) means the data stopped (a stall, an unplugged
+    adapter): round(step / period) - 1 invalid frames are inserted there."""
+    F = s.frames
+    period = 1.0 / s.rate_hz
+    report["frames_in"] = F
+    report["frames_inserted"] = 0
+    if F < 2:
+        return s
+    t = np.asarray(s.t, dtype=float)
+    dt = np.diff(t)
+    jump = dt > max(min_gap_s, 3 * period)
+    add = np.where(jump, np.rint(dt / period).astype(int) - 1, 0)
+    add = np.maximum(add, 0)
+    inserted = int(add.sum())
+    if inserted == 0:
+        return s
+    report["frames_inserted"] = inserted
+    idx = np.arange(F) + np.concatenate([[0], np.cumsum(add)])
+    N = F + inserted
+    pos = np.full((N,) + s.pos.shape[1:], np.nan)
+    quat = np.full((N,) + s.quat.shape[1:], np.nan)
+    valid = np.zeros((N, s.pos.shape[1]), dtype=bool)
+    pos[idx] = s.pos
+    quat[idx] = s.quat
+    valid[idx] = s.valid
+    tt = t[0] + np.arange(N) * period
+    mk = [(int(idx[min(i, F - 1)]), k, txt) for (i, k, txt) in s.markers]
+    return replace(s, t=tt, pos=pos, quat=quat, valid=valid, markers=mk)
+
+
+def drop_saturated(s: SensorStreams, report: dict) -> np.ndarray:
+    fs = s.full_scale_m
+    sat = np.any(np.abs(s.pos) >= fs * (1 - 1e-3), axis=-1) & s.valid
+    report["saturated"] = int(sat.sum())
+    return s.valid & ~sat & np.all(np.isfinite(s.pos), axis=-1) & np.all(np.isfinite(s.quat), axis=-1)
+
+
+def _last_valid_index(valid: np.ndarray) -> np.ndarray:
+    """For each (frame, sensor), the index of the last valid frame strictly before it (-1: none)."""
+    F = valid.shape[0]
+    idx = np.where(valid, np.arange(F)[:, None], -1)
+    prev = np.maximum.accumulate(idx, axis=0)
+    out = np.full_like(prev, -1)
+    out[1:] = prev[:-1]
+    return out
+
+
+def repair_hemisphere(pos: np.ndarray, valid: np.ndarray, hip: int, report: dict) -> np.ndarray:
+    """Undo the device's p -> -p hemisphere flips. pos (F, S, 3), valid (F, S)."""
+    F, S, _ = pos.shape
+    prev = _last_valid_index(valid)
+    has_prev = prev >= 0
+    pp = np.take_along_axis(pos, np.maximum(prev, 0)[:, :, None], axis=0)
+    dot = np.sum(np.nan_to_num(pos) * np.nan_to_num(pp), axis=-1)
+    same = np.linalg.norm(pos - pp, axis=-1)
+    flip_d = np.linalg.norm(pos + pp, axis=-1)
+    flip = valid & has_prev & (dot < 0) & (flip_d < same)
+    parity = np.cumsum(flip, axis=0) % 2
+    sign = np.where(parity == 1, -1.0, 1.0)
+    out = pos * sign[:, :, None]
+    # absolute branch per sensor and per stretch: the body must be whole.
+    # Choose, for the hip, the branch whose head-above-hip is consistent later;
+    # here: for every other sensor, per frame, the branch closer to the hip.
+    hp = out[:, hip]
+    hp_f = _ffill(hp, valid[:, hip])
+    fixes = 0
+    for k in range(S):
+        if k == hip:
+            continue
+        d_keep = np.linalg.norm(out[:, k] - hp_f, axis=-1)
+        d_flip = np.linalg.norm(-out[:, k] - hp_f, axis=-1)
+        bad = valid[:, k] & (d_flip + 0.3 < d_keep)
+        fixes += int(bad.sum())
+        out[bad, k] = -out[bad, k]
+    report["hemisphere_flips"] = int(flip.sum())
+    report["hemisphere_branch_fixes"] = fixes
+    return out
+
+
+def choose_hip_branch(pos: np.ndarray, valid: np.ndarray, sites, report: dict) -> np.ndarray:
+    """The device cannot tell the whole body at p from one at -p: pick the
+    branch where the head is above the feet along the transmitter's -Z
+    (the transmitter stands roughly level, Z down)."""
+    try:
+        h, lf, rf = sites.index("head"), sites.index("left_foot"), sites.index("right_foot")
+    except ValueError:
+        return pos
+    m = valid[:, h] & valid[:, lf] & valid[:, rf]
+    if not np.any(m):
+        return pos
+    feet = 0.5 * (pos[m, lf] + pos[m, rf])
+    up = -(pos[m, h] - feet)[:, 2]
+    if np.median(up) < 0:
+        report["whole_body_flipped"] = True
+        return -pos
+    return pos
+
+
+def _ffill(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    F = x.shape[0]
+    idx = np.where(valid, np.arange(F), -1)
+    idx = np.maximum.accumulate(idx)
+    first = np.argmax(valid) if np.any(valid) else 0
+    idx = np.where(idx < 0, first, idx)
+    return x[idx]
+
+
+def detect_spikes(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, spike_m: float, spike_deg: float,
+                  report: dict) -> np.ndarray:
+    """Mark as invalid samples that jump away from their neighbours' cubic prediction.
+
+    Prediction from frames t-2, t-1, t+1, t+2 (all must be valid):
+    p_hat = (-p[t-2] + 4 p[t-1] + 4 p[t+1] - p[t+2]) / 6."""
+    F = pos.shape[0]
+    bad = np.zeros(valid.shape, dtype=bool)
+    if F < 5:
+        report["spikes"] = 0
+        return valid
+    p = np.nan_to_num(pos)
+    pred = (-p[:-4] + 4 * p[1:-3] + 4 * p[3:-1] - p[4:]) / 6.0
+    res = np.linalg.norm(p[2:-2] - pred, axis=-1)
+    nb_ok = valid[:-4] & valid[1:-3] & valid[3:-1] & valid[4:]
+    q = np.nan_to_num(quat)
+    # orientation: angle to the slerp midpoint of the two neighbours
+    qm = Q.slerp(q[1:-3], q[3:-1], 0.5)
+    ang = np.degrees(Q.angle_between(Q.normalize(q[2:-2] + 1e-12), qm))
+    cand_p = nb_ok & valid[2:-2] & (res > spike_m)
+    cand_q = nb_ok & valid[2:-2] & valid[1:-3] & valid[3:-1] & (ang > spike_deg)
+    # a spike also disturbs its neighbours' residuals (by 4/6): keep local maxima
+    r = np.where(cand_p, res, 0.0)
+    rp = np.pad(r, ((1, 1), (0, 0)))
+    locmax = (r >= rp[:-2]) & (r >= rp[2:])
+    bad[2:-2] = (cand_p & locmax) | cand_q
+    # a sample far from BOTH neighbours (isolated jump) where the cubic is not available
+    d_prev = np.full(valid.shape, np.inf)
+    d_next = np.full(valid.shape, np.inf)
+    d_prev[1:] = np.linalg.norm(p[1:] - p[:-1], axis=-1)
+    d_next[:-1] = np.linalg.norm(p[:-1] - p[1:], axis=-1)
+    d_prev[1:][~(valid[1:] & valid[:-1])] = np.inf
+    d_next[:-1][~(valid[:-1] & valid[1:])] = np.inf
+    iso = valid & (np.minimum(d_prev, d_next) > 3 * spike_m) & np.isfinite(np.minimum(d_prev, d_next))
+    bad |= iso
+    report["spikes"] = int(bad.sum())
+    return valid & ~bad
+
+
+def fill_gaps(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, rate_hz: float, max_fill_s: float,
+              report: dict):
+    """Fill invalid samples: PCHIP per position coordinate, slerp for orientation.
+
+    Returns filled pos, quat, and a (F, S) bool mask of samples in gaps longer
+    than max_fill_s (bridged but flagged)."""
+    F, S, _ = pos.shape
+    pos = pos.copy()
+    quat = quat.copy()
+    long_gap = np.zeros((F, S), dtype=bool)
+    filled = 0
+    gaps = []
+    t = np.arange(F, dtype=float)
+    for k in range(S):
+        v = valid[:, k]
+        nv = int(v.sum())
+        if nv == 0:
+            continue
+        if nv == F:
+            continue
+        good = np.nonzero(v)[0]
+        miss = np.nonzero(~v)[0]
+        filled += miss.size
+        if nv >= 2:
+            pos[miss, k] = PchipInterpolator(good, pos[good, k], axis=0, extrapolate=False)(t[miss])
+        # before the first / after the last valid sample: hold
+        before = miss[miss < good[0]]
+        after = miss[miss > good[-1]]
+        pos[before, k] = pos[good[0], k]
+        pos[after, k] = pos[good[-1], k]
+        # orientation slerp between the neighbouring valid samples
+        prev = np.searchsorted(good, miss) - 1
+        nxt = prev + 1
+        pi = good[np.clip(prev, 0, nv - 1)]
+        ni = good[np.clip(nxt, 0, nv - 1)]
+        span = np.maximum(ni - pi, 1)
+        frac = np.clip((miss - pi) / span, 0.0, 1.0)
+        frac = np.where(prev < 0, 1.0, np.where(nxt >= nv, 0.0, frac))
+        quat[miss, k] = Q.slerp(quat[pi, k], quat[ni, k], frac)
+        # gap lengths
+        edges = np.diff(np.concatenate([[0], (~v).astype(int), [0]]))
+        starts = np.nonzero(edges == 1)[0]
+        ends = np.nonzero(edges == -1)[0]
+        for a, b in zip(starts, ends):
+            gaps.append((k, int(a), int(b - a)))
+            if (b - a) / rate_hz > max_fill_s:
+                long_gap[a:b, k] = True
+    report["filled_records"] = int(filled)
+    report["gaps"] = len(gaps)
+    report["long_gaps"] = [dict(sensor=int(k), frame=a, frames=n) for (k, a, n) in gaps if n / rate_hz > max_fill_s]
+    report["longest_gap_frames"] = max((n for (_, _, n) in gaps), default=0)
+    return pos, quat, long_gap
+
+
+def lowpass(x: np.ndarray, rate_hz: float, cutoff_hz: float | None, axis: int = 0) -> np.ndarray:
+    """Zero-phase Butterworth low-pass (order 2, applied forward and back)."""
+    if cutoff_hz is None or cutoff_hz <= 0 or cutoff_hz >= 0.5 * rate_hz or x.shape[axis] < 16:
+        return x
+    sos = butter(2, cutoff_hz / (0.5 * rate_hz), output="sos")
+    return sosfiltfilt(sos, x, axis=axis, padtype="odd", padlen=min(x.shape[axis] - 1, 3 * 15))
+
+
+def clean(s: SensorStreams, *, smooth_hz: float | None = 6.0, max_fill_s: float = 0.5,
+          spike_m: float = 0.06, spike_deg: float = 25.0, report: dict | None = None):
+    """The whole cleaning chain. Returns (cleaned SensorStreams with every
+    sample valid and filled, report dict, long-gap mask (F, S))."""
+    report = {} if report is None else report
+    s = uniform_clock(s, report)
+    valid = drop_saturated(s, report)
+    report["missing_records"] = int((~s.valid).sum())
+    hip = s.sites.index("hip") if "hip" in s.sites else 0
+    pos = np.where(valid[..., None], s.pos, np.nan)
+    quat = np.where(valid[..., None], s.quat, np.nan)
+    pos = repair_hemisphere(pos, valid, hip, report)
+    pos = choose_hip_branch(pos, valid, list(s.sites), report)
+    # quaternion sign continuity over valid samples
+    qf = _ffill_all(quat, valid)
+    quat = Q.unroll(qf, axis=0)
+    quat = np.where(valid[..., None], quat, np.nan)
+    valid = detect_spikes(pos, quat, valid, spike_m, spike_deg, report)
+    pos, quat, long_gap = fill_gaps(pos, quat, valid, s.rate_hz, max_fill_s, report)
+    dead = ~np.any(valid, axis=0)
+    report["dead_sensors"] = [s.sites[k] for k in np.nonzero(dead)[0]]
+    quat = Q.unroll(np.nan_to_num(quat), axis=0)
+    pos = np.nan_to_num(pos)
+    if smooth_hz:
+        pos = lowpass(pos, s.rate_hz, smooth_hz)
+        quat = Q.normalize(lowpass(quat, s.rate_hz, smooth_hz))
+    report["smooth_hz"] = smooth_hz
+    out = replace(s, pos=pos, quat=Q.normalize(quat + 0.0), valid=np.ones_like(valid))
+    return out, report, long_gap
+
+
+def _ffill_all(q: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    out = np.empty_like(q)
+    for k in range(q.shape[1]):
+        if np.any(valid[:, k]):
+            out[:, k] = _ffill(q[:, k], valid[:, k])
+        else:
+            out[:, k] = Q.IDENTITY
+    return out

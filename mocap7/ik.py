@@ -1,0 +1,112 @@
+"""Analytic inverse kinematics kernels, vectorised over frames.
+
+Conventions: positions (F, 3) in any one unit, world frame; quaternions
+(F, 4) (w, x, y, z) as in quat.py. Kernels trust their input.
+
+The two-bone solve is the paper's: with L1, L2 the segment lengths and L3
+the base-to-target distance, the middle joint's interior angle is
+psi = arccos((L1^2 + L2^2 - L3^2) / (2 L1 L2)); the middle joint lies on a
+circle about the base->target axis, and the *swivel* (where on that circle)
+comes from a bend direction derived from the end sensor's orientation.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import quat as Q
+
+
+def _unit(v: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.maximum(n, eps)
+
+
+def soft_reach(d: np.ndarray, d_max: np.ndarray, soft: float) -> np.ndarray:
+    """Map a base-to-target distance to a reachable one without a kink.
+
+    Below d_max - soft the distance is unchanged; above it approaches d_max
+    asymptotically (C1), so a target moving past full extension straightens
+    the limb smoothly instead of popping."""
+    if soft <= 0:
+        return np.minimum(d, d_max)
+    k = d_max - soft
+    over = np.maximum(d - k, 0.0)
+    return np.where(d < k, d, k + soft * (1.0 - np.exp(-over / soft)))
+
+
+def two_bone(base: np.ndarray, target: np.ndarray, L1: float, L2: float,
+             bend_dir: np.ndarray, soft: float = 0.0, min_angle: float = 0.0):
+    """Solve a two-bone limb.
+
+    base, target: (F, 3); L1, L2: segment lengths; bend_dir: (F, 3) the
+    direction the middle joint should point to (any length, only its part
+    perpendicular to the base->target axis is used); soft: soft-reach
+    distance; min_angle: the smallest interior angle allowed (radians; the
+    limb cannot fold tighter). Returns (mid (F,3), end (F,3), interior angle
+    psi (F,), reach ratio L3/(L1+L2) before clamping (F,))."""
+    axis = target - base
+    d = np.linalg.norm(axis, axis=-1)
+    u = axis / np.maximum(d, 1e-12)[:, None]
+    dmax = L1 + L2
+    # the tightest fold allowed: interior angle >= min_angle
+    dmin = np.sqrt(max(L1 * L1 + L2 * L2 - 2 * L1 * L2 * np.cos(min_angle), 0.0))
+    dmin = max(dmin, abs(L1 - L2) + 1e-9)
+    de = soft_reach(d, dmax, soft)
+    de = np.maximum(de, dmin)
+    cos_psi = np.clip((L1 * L1 + L2 * L2 - de * de) / (2 * L1 * L2), -1.0, 1.0)
+    psi = np.arccos(cos_psi)
+    # angle at the base between the axis and the first segment
+    cos_a = np.clip((L1 * L1 + de * de - L2 * L2) / (2 * L1 * np.maximum(de, 1e-12)), -1.0, 1.0)
+    sin_a = np.sqrt(1.0 - cos_a * cos_a)
+    # bend direction perpendicular to the axis
+    b = bend_dir - np.sum(bend_dir * u, axis=-1, keepdims=True) * u
+    bn = np.linalg.norm(b, axis=-1)
+    # degenerate: pick any perpendicular
+    fallback = np.cross(u, np.array([0.0, 0.0, 1.0]))
+    fb2 = np.cross(u, np.array([1.0, 0.0, 0.0]))
+    fallback = np.where(np.linalg.norm(fallback, axis=-1, keepdims=True) < 1e-6, fb2, fallback)
+    b = np.where((bn < 1e-9)[:, None], fallback, b)
+    b = _unit(b)
+    mid = base + L1 * (cos_a[:, None] * u + sin_a[:, None] * b)
+    end = base + de[:, None] * u
+    return mid, end, psi, d / dmax
+
+
+def frame_rotation(a_from: np.ndarray, b_from: np.ndarray, a_to: np.ndarray, b_to: np.ndarray) -> np.ndarray:
+    """The rotation taking the frame spanned by (a_from, b_from) to the one by
+    (a_to, b_to): a maps exactly onto a, b onto the part of b perpendicular
+    to a. All (F, 3) (or broadcastable); returns (F, 4)."""
+    def basis(a, b):
+        x = _unit(a)
+        z = _unit(np.cross(x, b))
+        y = np.cross(z, x)
+        return np.stack([x, y, z], axis=-1)  # columns
+    Mf = basis(a_from, b_from)
+    Mt = basis(a_to, b_to)
+    R = Mt @ np.swapaxes(Mf, -1, -2)
+    return Q.from_matrix(R)
+
+
+def limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T):
+    """World-space deltas of the two bones of a limb from their T-pose.
+
+    base, mid, end: (F, 3) solved joint positions; dir1_T, dir2_T: (3,) the
+    T-pose directions of the upper and lower bone; hinge_T: (3,) the limb's
+    hinge axis in the T-pose (the positive-flexion axis: rotating dir1_T
+    about it moves the lower bone the way the joint bends).
+    Returns D1, D2 (F, 4): G_bone = D * G_bone_T."""
+    d1 = mid - base
+    d2 = end - mid
+    n = np.cross(d1, d2)
+    nn = np.linalg.norm(n, axis=-1, keepdims=True)
+    # straight limb: keep the normal from the bend direction implied by geometry
+    # (the caller passes the solved positions, which are never exactly straight
+    # unless the target is out of reach; then fall back to the hinge rotated
+    # with the upper bone's swing)
+    swing1 = Q.between(np.broadcast_to(dir1_T, d1.shape), d1)
+    n_fallback = Q.rotate(swing1, np.broadcast_to(hinge_T, d1.shape))
+    w = np.clip(nn / (1e-3 * np.linalg.norm(d1, axis=-1, keepdims=True) * np.linalg.norm(d2, axis=-1, keepdims=True) + 1e-30), 0, 1)
+    n = _unit(n) * w + n_fallback * (1 - w)
+    D1 = frame_rotation(dir1_T, hinge_T, d1, n)
+    D2 = frame_rotation(dir2_T, hinge_T, d2, n)
+    return D1, D2

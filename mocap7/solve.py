@@ -1,0 +1,539 @@
+"""The solve: cleaned sensor streams + a character -> motion on the character.
+
+Pipeline (each stage a function over whole arrays, timed in the report):
+  clean (clean.py) -> calibrate (calibrate.py) -> targets -> IK (ik.py) -> Motion
+
+Conventions: world Y up, metres inside, actor facing +Z at calibration;
+quaternions (w, x, y, z) (quat.py); the output Motion is in the character's
+units (skeleton.units_m) with frame i = sample i of the take (unless cut by
+from/to or resampled by fps).
+
+IK (docs/solve.md):
+  * root (hips) from the hip sensor (position minus its mount offset,
+    rotation through its mount);
+  * spine joints between hips and chest share the rotation from hips to the
+    chest sensor, weighted by their height along the chain, then swing so
+    the chest joint reaches the chest sensor's joint target; neck joints
+    likewise between chest and head;
+  * arms and legs: analytic two-bone IK; the elbow's swivel puts the
+    forearm closest to the hand's long axis (a neutral wrist, invariant to
+    pronation), the knee's swivel puts the leg's hinge axis on the foot's
+    lateral axis (invariant to ankle flexion); each is blended with a
+    body-relative pole where ill-conditioned; soft reach near full
+    extension; elbows and knees are hinges that never hyperextend;
+  * a share of the hand's twist goes to the forearm (pronation);
+  * clavicles lift towards the hand when it goes above the shoulder or
+    across the body;
+  * hands and feet take their sensors' orientation (wrist and ankle swing
+    limited to human ranges);
+  * foot contacts from the foot sensors; planted feet are pinned with
+    smooth release and kept above the floor.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import calibrate as C
+from . import clean as CL
+from . import ik
+from . import quat as Q
+from .errors import CalibrationError, CharacterError, DataError, UsageError
+from .skeleton import Motion, fk
+from .streams import SensorStreams
+
+REQUIRED_SITES = ("hip", "head", "left_hand", "right_hand", "left_foot", "right_foot")
+
+
+@dataclass
+class SolveOptions:
+    calibration: str = "auto"          # auto | marker | START-END (seconds)
+    smooth_hz: float | None = 6.0      # None/0: off
+    foot_lock: bool = True
+    from_s: float | None = None
+    to_s: float | None = None
+    fps: float | None = None
+    forearm_twist: float = 0.6         # share of the hand's twist the forearm takes
+    soft_reach_m: float = 0.004
+    max_fill_s: float = 0.5
+    ratio_tolerance: float = 0.06      # actor/character ratios within this are taken as 1
+
+
+@dataclass
+class SolveResult:
+    motion: Motion
+    report: dict
+    calibration: C.Calibration
+    world_sensors: tuple = field(default=None)   # (pos (F,S,3) m, quat (F,S,4)) world
+
+
+def _unit(v):
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+
+
+def _timed(report, name):
+    class _T:
+        def __enter__(self):
+            self.t = time.perf_counter()
+
+        def __exit__(self, *a):
+            report.setdefault("timings_s", {})[name] = round(time.perf_counter() - self.t, 4)
+    return _T()
+
+
+def _calibration_window(s: SensorStreams, opts: SolveOptions) -> tuple[tuple[int, int], str]:
+    spec = (opts.calibration or "auto").strip().lower()
+    F = s.frames
+    if spec == "marker" or spec == "auto":
+        marks = [i for (i, k, _) in s.markers if k == "calibration"]
+        if marks:
+            a = max(0, marks[0] - int(0.25 * s.rate_hz))
+            b = min(F, marks[0] + int(0.75 * s.rate_hz))
+            return (a, b), "marker"
+        if spec == "marker":
+            raise CalibrationError("the take has no calibration marker (press Enter during `record`, "
+                                   "or give --calibration auto or START-END in seconds)")
+    if spec == "auto" or spec == "marker":
+        w = C.find_tpose(s.pos, list(s.sites), s.rate_hz)
+        if w is None:
+            raise CalibrationError("no calibration pose found (no still T-pose with arms spread); "
+                                   "give the hold with --calibration START-END in seconds, e.g. --calibration 0-2")
+        return w, "auto"
+    return C.parse_window(spec, s.rate_hz, F), "given"
+
+
+def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None = None) -> SolveResult:
+    opts = opts or SolveOptions()
+    report: dict = {"frames_take": streams.frames, "rate_hz": streams.rate_hz}
+    sites = list(streams.sites)
+    for s in REQUIRED_SITES:
+        if s not in sites:
+            raise DataError(f"the take has no {s} sensor (sites: {', '.join(sites)}); the solve needs "
+                            f"{', '.join(REQUIRED_SITES)} (chest optional)")
+    if streams.frames < 2:
+        raise DataError("the take is empty (fewer than 2 frames)")
+    # ---------------------------------------------------------------- clean
+    with _timed(report, "clean"):
+        cs, crep, long_gap = CL.clean(streams, smooth_hz=opts.smooth_hz, max_fill_s=opts.max_fill_s)
+    report["clean"] = crep
+    warnings = report.setdefault("warnings", [])
+    for d in crep.get("dead_sensors", []):
+        if d != "chest":
+            raise DataError(f"the {d} sensor has no valid sample in the take")
+    chest_ok = "chest" in sites and "chest" not in crep.get("dead_sensors", [])
+    if not chest_ok:
+        warnings.append("no chest sensor: the spine is solved from hip and head (six-sensor layout)")
+    # ---------------------------------------------------------------- calibrate
+    with _timed(report, "calibrate"):
+        window, how = _calibration_window(cs, opts)
+        cal = calibrate(cs, character, window, chest_ok)
+    report["calibration"] = dict(cal.as_dict(), window_source=how,
+                                 window_s=[round(window[0] / cs.rate_hz, 3), round(window[1] / cs.rate_hz, 3)])
+    # ---------------------------------------------------------------- IK
+    with _timed(report, "targets"):
+        wpos, wquat = cal.to_world(cs.pos, cs.quat)
+    with _timed(report, "ik"):
+        rot, trans, irep = solve_ik(character, cal, wpos, wquat, cs.rate_hz, opts, chest_ok)
+    report["ik"] = irep
+    F = rot.shape[0]
+    motion = Motion(character.skeleton, rot, trans, 1.0 / cs.rate_hz)
+    # ---------------------------------------------------------------- cut / resample
+    a, b = 0, F
+    if opts.from_s is not None:
+        a = int(round(opts.from_s * cs.rate_hz))
+    if opts.to_s is not None:
+        b = int(round(opts.to_s * cs.rate_hz))
+    if a >= F:
+        raise UsageError(f"--from {opts.from_s} is past the end of the take ({F / cs.rate_hz:.2f} s)")
+    if b <= a:
+        raise UsageError("--to must be after --from")
+    b = min(b, F)
+    if (a, b) != (0, F):
+        motion = Motion(motion.skeleton, motion.rotations[a:b], motion.translations[a:b], motion.frame_time)
+    if opts.fps:
+        motion = resample(motion, opts.fps)
+    report["frames_out"] = motion.frames
+    report["fps_out"] = round(motion.fps, 6)
+    return SolveResult(motion, report, cal, (wpos, wquat))
+
+
+def resample(m: Motion, fps: float) -> Motion:
+    """Resample a motion to fps (slerp rotations, linear translations)."""
+    if fps <= 0:
+        raise UsageError(f"--fps must be > 0, got {fps}")
+    T = (m.frames - 1) * m.frame_time
+    n = int(np.floor(T * fps + 1e-9)) + 1
+    t = np.arange(n) / fps
+    x = t / m.frame_time
+    i0 = np.clip(np.floor(x).astype(int), 0, m.frames - 1)
+    i1 = np.clip(i0 + 1, 0, m.frames - 1)
+    f = (x - i0)
+    rot = Q.slerp(m.rotations[i0], m.rotations[i1], np.broadcast_to(f[:, None], (n, m.rotations.shape[1])))
+    tr = m.translations[i0] * (1 - f)[:, None, None] + m.translations[i1] * f[:, None, None]
+    return Motion(m.skeleton, rot, tr, 1.0 / fps)
+
+
+# ====================================================================== calibration
+
+def _tpose_m(character):
+    grot, gpos = character.tpose_fk()
+    return grot, gpos * character.skeleton.units_m
+
+
+def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True) -> C.Calibration:
+    sites = list(cs.sites)
+    notes: list = []
+    a, b = window
+    if b - a < 2:
+        raise CalibrationError("the calibration window is shorter than 2 frames")
+    up, src = C.estimate_up(cs.pos, cs.quat, sites, window, cs.rate_hz, notes)
+    cal_pos_tx = np.median(cs.pos[a:b], axis=0)
+    R_wt = C.world_frame(cal_pos_tx, sites, up)
+    cal_pos = Q.rotate(R_wt, cal_pos_tx)
+    cal_q = Q.normalize(np.mean(Q.unroll(Q.mul(np.broadcast_to(R_wt, cs.quat[a:b].shape), cs.quat[a:b])), axis=0))
+    roles = character.roles
+    grot_T, gpos_T = _tpose_m(character)
+    bones = []
+    for s in sites:
+        role = C.SITE_BONE.get(s)
+        if role is None or role not in roles:
+            if s == "chest" and role in (None,) or (s == "chest" and "chest" not in roles):
+                bones.append(-1)
+                continue
+            raise CharacterError(f"the character has no {role} joint for the {s} sensor")
+        bones.append(roles[role])
+    # actor height from the sensors (head sensor to the floor-most foot sensor + priors)
+    height_T = float(gpos_T[roles["head"], 1] - min(gpos_T[roles["left_foot"], 1], gpos_T[roles["right_foot"], 1]))
+    scale = height_T / 1.40 if height_T > 0 else 1.0   # priors are for a 1.75 m actor (head joint ~1.4 m above ankles)
+    # place the character's T-pose among the sensors: c = mean(sensor - joint - prior offset)
+    diffs = []
+    for k, s in enumerate(sites):
+        if bones[k] < 0 or (s == "chest" and not chest_ok):
+            continue
+        prior = np.asarray(C.SITE_PRIOR.get(s, (0, 0, 0))) * scale
+        diffs.append(cal_pos[k] - gpos_T[bones[k]] - prior)
+    c = np.mean(diffs, axis=0)
+    mount_off = np.zeros((len(sites), 3))
+    mount_rot = np.tile(Q.IDENTITY, (len(sites), 1))
+    for k, s in enumerate(sites):
+        j = bones[k]
+        if j < 0:
+            continue
+        mount_off[k] = Q.inv_rotate(grot_T[j], cal_pos[k] - c - gpos_T[j])
+        mount_rot[k] = Q.mul(Q.conj(grot_T[j]), cal_q[k])
+    # floor: keep the character's own floor (its T-pose as defined) unless its feet are below y = 0
+    foot_low = _lowest_foot_point(character, gpos_T)
+    dy = -min(0.0, foot_low)
+    t_wt = -c + np.array([0.0, dy, 0.0])
+    # rotate translation into the transmitter->world map: p_w = R p_tx + t
+    actor = {"height_m": float(character.skeleton.units_m and (cal_pos[sites.index("head")][1] - min(cal_pos[sites.index("left_foot")][1], cal_pos[sites.index("right_foot")][1]) + 0.0) + 0.0)}
+    span = np.linalg.norm(cal_pos[sites.index("left_hand")] - cal_pos[sites.index("right_hand")])
+    actor["hand_sensor_span_m"] = float(span)
+    ratios = {"arm": 1.0, "leg": 1.0, "spine": 1.0}
+    return C.Calibration(window=(a, b), R_wt=R_wt, t_wt=t_wt, mount_rot=mount_rot, mount_off=mount_off,
+                         sites=tuple(sites), bones=bones, actor=actor, ratios=ratios, up_source=src, notes=notes)
+
+
+def _lowest_foot_point(character, gpos_T) -> float:
+    r = character.roles
+    js = [r[k] for k in ("left_foot", "right_foot", "left_toes", "right_toes") if k in r]
+    ys = [gpos_T[j, 1] for j in js]
+    sk = character.skeleton
+    grot_T, _ = character.tpose_fk()
+    for j in js:
+        if j in sk.end_sites:
+            ys.append(gpos_T[j, 1] + Q.rotate(grot_T[j], sk.end_sites[j] * sk.units_m)[1])
+    return float(min(ys))
+
+
+# ====================================================================== IK
+
+def _chain_between(skel, top: int, bottom: int) -> list[int]:
+    """Joints from top (exclusive) down to bottom (inclusive), or [] if bottom is not below top."""
+    ch = skel.chain(bottom)
+    if top not in ch:
+        return []
+    return ch[ch.index(top) + 1:]
+
+
+def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOptions, chest_ok=True):
+    """All frames at once. wpos (F,S,3) m world, wquat (F,S,4).
+    Returns local rotations (F,J,4), local translations (F,J,3) in character units, report."""
+    sk = character.skeleton
+    um = sk.units_m
+    roles = character.roles
+    F = wpos.shape[0]
+    J = sk.n
+    sites = list(cal.sites)
+    grot_T, gpos_T = _tpose_m(character)
+    tpose_local = np.asarray(character.tpose, dtype=float)
+    irep: dict = {}
+
+    # sensor -> bone global rotation and joint target (world metres)
+    def bone_from(site):
+        k = sites.index(site)
+        g = Q.mul(wquat[:, k], Q.conj(cal.mount_rot[k]))
+        p = wpos[:, k] - Q.rotate(g, np.broadcast_to(cal.mount_off[k], (F, 3)))
+        return g, p
+
+    G = np.full((F, J, 4), np.nan)
+    P = np.full((F, J, 3), np.nan)
+    done = np.zeros(J, dtype=bool)
+    loc = np.broadcast_to(tpose_local, (F, J, 4)).copy()
+    trans = np.broadcast_to(sk.offsets, (F, J, 3)).copy()
+
+    def fk_from(j):
+        """Global of j from its parent's global and loc/trans (parent must be done)."""
+        p = sk.parents[j]
+        if p < 0:
+            G[:, j] = loc[:, j]
+            P[:, j] = trans[:, j] * um
+        else:
+            G[:, j] = Q.mul(G[:, p], loc[:, j])
+            P[:, j] = P[:, p] + Q.rotate(G[:, p], trans[:, j] * um)
+        done[j] = True
+
+    def set_global(j, g):
+        p = sk.parents[j]
+        loc[:, j] = g if p < 0 else Q.inv_mul(G[:, p], g)
+        fk_from(j)
+
+    def ensure(j):
+        """FK for j and its undone ancestors."""
+        for a in sk.chain(j):
+            if not done[a]:
+                fk_from(a)
+
+    # ---- root / hips
+    hips = roles["hips"]
+    g_h, p_h = bone_from("hip")
+    anc = sk.chain(hips)[:-1]
+    for a in anc:
+        fk_from(a)
+    # position: the hips' own position channels if it has them, else move the top-most joint that has
+    movers = [j for j in sk.chain(hips) if sk.has_position(j)] or [sk.chain(hips)[0]]
+    mover = movers[-1]
+    set_global(hips, g_h)
+    if mover == hips:
+        par = sk.parents[hips]
+        if par < 0:
+            trans[:, hips] = p_h / um
+        else:
+            trans[:, hips] = Q.inv_rotate(G[:, par], p_h - P[:, par]) / um
+        fk_from(hips)
+    else:
+        # shift the mover so the hips land on target (ancestors keep their T-pose rotation)
+        delta = p_h - P[:, hips]
+        par = sk.parents[mover]
+        if par < 0:
+            trans[:, mover] += delta / um
+        else:
+            trans[:, mover] += Q.inv_rotate(G[:, par], delta) / um
+        for a in sk.chain(hips)[sk.chain(hips).index(mover):]:
+            fk_from(a)
+    D_h = Q.mul(g_h, Q.conj(grot_T[hips]))
+
+    # ---- spine to chest, neck to head
+    chest = roles["chest"]
+    head = roles["head"]
+    g_head, p_head = bone_from("head")
+    D_head = Q.mul(g_head, Q.conj(grot_T[head]))
+    if chest_ok:
+        g_c, p_c = bone_from("chest")
+        D_c = Q.mul(g_c, Q.conj(grot_T[chest]))
+    else:
+        # six sensors: the chest takes a share of the hips-to-head rotation
+        D_c = Q.slerp(D_h, D_head, 0.6)
+        g_c = Q.mul(D_c, grot_T[chest])
+        p_c = None
+    _bend_chain(sk, hips, chest, D_h, D_c, grot_T, gpos_T, set_global, G, P, p_c, irep, "spine")
+    _bend_chain(sk, chest, head, D_c, D_head, grot_T, gpos_T, set_global, G, P, p_head, irep, "neck")
+    # everything else hanging off the trunk keeps its T-pose locals until solved
+    # ---- limbs
+    reach = {}
+    for side, sgn in (("left", 1.0), ("right", -1.0)):
+        # arm
+        ua, fa, hd = roles[f"{side}_upper_arm"], roles[f"{side}_forearm"], roles[f"{side}_hand"]
+        cl = roles.get(f"{side}_shoulder")
+        g_hand, p_wrist = bone_from(f"{side}_hand")
+        if cl is not None and cl in sk.chain(ua):
+            ensure(cl)
+            _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_c, sgn)
+        ensure(ua)
+        _solve_limb(sk, ua, fa, hd, p_wrist, g_hand, grot_T, gpos_T, G, P, set_global, ensure,
+                    bend_motion=np.array([0.0, 0.0, 1.0]), kind="arm", D_body=D_c,
+                    twist_share=opts.forearm_twist, soft=opts.soft_reach_m, reach=reach, name=f"{side}_arm")
+        # leg
+        ul, ll, ft = roles[f"{side}_upper_leg"], roles[f"{side}_lower_leg"], roles[f"{side}_foot"]
+        g_foot, p_ankle = bone_from(f"{side}_foot")
+        if opts.foot_lock:
+            p_ankle, contact = _foot_lock(p_ankle, g_foot, rate_hz, gpos_T[ft])
+            irep[f"{side}_foot_contact_fraction"] = round(float(contact.mean()), 4)
+        ensure(ul)
+        _solve_limb(sk, ul, ll, ft, p_ankle, g_foot, grot_T, gpos_T, G, P, set_global, ensure,
+                    bend_motion=np.array([0.0, 0.0, -1.0]), kind="leg", D_body=D_h,
+                    twist_share=0.0, soft=opts.soft_reach_m, reach=reach, name=f"{side}_leg")
+    irep["unreachable_fraction"] = {k: round(float(v), 4) for k, v in reach.items()}
+    # remaining joints: T-pose locals (already in loc)
+    return loc, trans, irep
+
+
+def _bend_chain(sk, top, bottom, D_top, D_bottom, grot_T, gpos_T, set_global, G, P, target, irep, name):
+    """Joints strictly below `top` down to `bottom` share the rotation from
+    D_top to D_bottom by their height along the chain; then the chain swings
+    so `bottom` reaches `target` (if given)."""
+    chain = _chain_between(sk, top, bottom)
+    if not chain:
+        return
+    # cumulative length fractions of each joint's position along the chain
+    pts = [gpos_T[top]] + [gpos_T[j] for j in chain]
+    seg = np.linalg.norm(np.diff(np.array(pts), axis=0), axis=-1)
+    total = max(seg.sum(), 1e-9)
+    # the joint's rotation acts on the segment below it: weight by where that segment sits
+    cum = np.cumsum(seg) / total  # at each chain joint's position
+    F = D_top.shape[0]
+    for i, j in enumerate(chain):
+        if j == bottom:
+            w = 1.0
+        else:
+            # rotation of joint j moves the segment from j to the next; centre of that segment
+            w = 0.5 * (cum[i] + cum[i + 1]) if i + 1 < len(cum) else 1.0
+        D = Q.slerp(D_top, D_bottom, np.full(F, w))
+        set_global(j, Q.mul(D, grot_T[j]))
+    if target is None or len(chain) < 2:
+        return
+    # swing: rotate the joints above `bottom` about the first chain joint so bottom hits the target
+    first = chain[0]
+    cur = P[:, bottom] - P[:, first]
+    want = target - P[:, first]
+    S = Q.between(cur, want)
+    ang = Q.angle(S)
+    lim = np.radians(25.0)
+    k = np.where(ang > lim, lim / np.maximum(ang, 1e-9), 1.0)
+    S = Q.slerp(np.broadcast_to(Q.IDENTITY, S.shape), S, k)
+    irep[f"{name}_reach_swing_deg_mean"] = round(float(np.degrees(ang).mean()), 3)
+    g_bottom = G[:, bottom].copy()
+    for j in chain[:-1]:
+        set_global(j, Q.mul(S, G[:, j]))
+    set_global(bottom, g_bottom)
+
+
+def _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_chest, sgn):
+    """Lift the clavicle towards the hand when it rises above the shoulder or
+    crosses the body: a share of the swing from the T-pose clavicle direction
+    to the direction of the wrist, limited."""
+    par = sk.parents[cl]
+    base = P[:, cl]
+    # T-pose direction of the clavicle, carried by the chest
+    d_T = gpos_T[ua] - gpos_T[cl]
+    d_cur = Q.rotate(D_chest, np.broadcast_to(d_T, base.shape))
+    to_hand = p_wrist - base
+    # in the chest's T-pose frame
+    loc_hand = Q.inv_rotate(D_chest, to_hand)
+    h = _unit(loc_hand)
+    up = h[:, 1]              # above the shoulder
+    across = -sgn * h[:, 0]   # towards the other side
+    fwd = h[:, 2]
+    elev = np.clip(up - 0.2, 0.0, None) * 0.35             # radians of lift
+    prot = np.clip(across + 0.1, 0.0, None) * 0.25 + np.clip(fwd - 0.3, 0, None) * 0.1
+    # rotation: lift about the forward axis, protraction about the vertical axis
+    ax_lift = np.array([0.0, 0.0, sgn])    # lifts +X (left) side upwards for the left clavicle
+    ax_prot = np.array([0.0, -sgn, 0.0])   # swings it forwards
+    qz = Q.from_axis_angle(np.broadcast_to(ax_lift, base.shape), np.minimum(elev, np.radians(30)))
+    qy = Q.from_axis_angle(np.broadcast_to(ax_prot, base.shape), np.minimum(prot, np.radians(25)))
+    Dl = Q.mul(D_chest, Q.mul(qy, qz))
+    set_global(cl, Q.mul(Dl, grot_T[cl]))
+    del d_cur, par
+
+
+def _solve_limb(sk, a, b, c, target, g_end, grot_T, gpos_T, G, P, set_global, ensure, *, bend_motion, kind,
+                D_body, twist_share, soft, reach, name):
+    """Two-bone IK for joints a (base) - b (middle) - c (end) to put c at target."""
+    F = target.shape[0]
+    base = P[:, a]
+    L1 = float(np.linalg.norm(gpos_T[b] - gpos_T[a]))
+    L2 = float(np.linalg.norm(gpos_T[c] - gpos_T[b]))
+    dir1_T = _unit(gpos_T[b] - gpos_T[a])
+    dir2_T = _unit(gpos_T[c] - gpos_T[b])
+    hinge_T = _unit(np.cross(dir1_T, bend_motion))
+    D_end = Q.mul(g_end, Q.conj(grot_T[c]))
+    u = _unit(target - base)
+    if kind == "arm":
+        # forearm closest to the hand's long axis: elbow away from the hand's perpendicular part
+        h = Q.rotate(D_end, np.broadcast_to(dir2_T, (F, 3)))
+        h_perp = h - np.sum(h * u, -1, keepdims=True) * u
+        bend = -h_perp
+        w = np.clip(np.linalg.norm(h_perp, axis=-1) / 0.35, 0.0, 1.0)[:, None]
+        # body pole: elbows down and slightly back
+        pole = Q.rotate(D_body, np.broadcast_to(np.array([0.0, -1.0, -0.3]), (F, 3)))
+        pole = pole - np.sum(pole * u, -1, keepdims=True) * u
+        bend = w * _unit(bend) + (1 - w) * _unit(pole)
+    else:
+        # the leg's hinge axis on the foot's lateral axis
+        n = Q.rotate(D_end, np.broadcast_to(hinge_T, (F, 3)))
+        bend_n = np.cross(u, n)
+        w = np.clip(np.linalg.norm(bend_n, axis=-1) / 0.5, 0.0, 1.0)[:, None]
+        pole = Q.rotate(D_body, np.broadcast_to(np.array([0.0, 0.0, 1.0]), (F, 3)))
+        bend = w * _unit(bend_n) + (1 - w) * _unit(pole - np.sum(pole * u, -1, keepdims=True) * u)
+    mid, end, psi, ratio = ik.two_bone(base, target, L1, L2, bend, soft=soft, min_angle=np.radians(25))
+    reach[name] = float(np.mean(ratio > 1.0))
+    D1, D2 = ik.limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T)
+    if twist_share:
+        W = Q.mul(Q.conj(D2), D_end)
+        _, tw = Q.swing_twist(W, dir2_T)
+        tw = Q.slerp(np.broadcast_to(Q.IDENTITY, tw.shape), tw, np.full(F, twist_share))
+        D2 = Q.mul(D2, tw)
+    # joints between a and b / b and c (twist bones) follow their parents
+    set_global(a, Q.mul(D1, grot_T[a]))
+    for j in _chain_between(sk, a, b):
+        set_global(j, Q.mul(D1 if j != b else D2, grot_T[j]))
+    if c in sk.chain(c) and b in sk.chain(c):
+        for j in _chain_between(sk, b, c)[:-1]:
+            set_global(j, Q.mul(D2, grot_T[j]))
+        set_global(c, Q.mul(D_end, grot_T[c]))
+    else:
+        # the end is not under the middle joint (a game rig's IK-style foot): set it directly
+        ensure(sk.parents[c])
+        set_global(c, Q.mul(D_end, grot_T[c]))
+
+
+def _foot_lock(p_ankle, g_foot, rate_hz, ankle_T):
+    """Pin the ankle while the foot is planted; smooth release.
+
+    Planted: ankle speed below 0.15 m/s and height within 4 cm of the foot's
+    low level. During a contact the target is the contact's mean position;
+    the transition blends over 0.1 s."""
+    F = p_ankle.shape[0]
+    v = np.linalg.norm(np.gradient(p_ankle, axis=0), axis=-1) * rate_hz
+    low = np.percentile(p_ankle[:, 1], 5)
+    planted = (v < 0.15) & (p_ankle[:, 1] < low + 0.04)
+    # remove one-frame blips
+    pl = planted.astype(float)
+    pl = np.convolve(pl, np.ones(3) / 3, mode="same") > 0.5
+    edges = np.diff(np.concatenate([[0], pl.astype(int), [0]]))
+    starts = np.nonzero(edges == 1)[0]
+    ends = np.nonzero(edges == -1)[0]
+    out = p_ankle.copy()
+    wgt = np.zeros(F)
+    anchor = np.zeros((F, 3))
+    n = max(int(round(0.1 * rate_hz)), 1)
+    for s0, s1 in zip(starts, ends):
+        if s1 - s0 < 3:
+            continue
+        m = np.mean(p_ankle[s0:s1], axis=0)
+        lo, hi = max(0, s0 - n), min(F, s1 + n)
+        ramp = np.ones(hi - lo)
+        r_in = np.arange(1, s0 - lo + 1) / (s0 - lo + 1) if s0 > lo else np.empty(0)
+        r_out = np.arange(hi - s1, 0, -1) / (hi - s1 + 1) if hi > s1 else np.empty(0)
+        ramp[:s0 - lo] = r_in
+        if hi > s1:
+            ramp[s1 - lo:] = r_out
+        ramp = 0.5 - 0.5 * np.cos(np.pi * ramp)
+        upd = ramp > wgt[lo:hi]
+        anchor[lo:hi][upd] = m
+        wgt[lo:hi] = np.maximum(wgt[lo:hi], ramp)
+    # pin only the horizontal motion fully; keep vertical from the sensor but never below the contact level
+    tgt = out * (1 - wgt[:, None]) + anchor * wgt[:, None]
+    return tgt, pl
