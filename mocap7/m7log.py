@@ -423,6 +423,25 @@ def read_header(path: str) -> dict:
             f.close()
 
 
+def read_raw(path: str) -> tuple[dict, bytes]:
+    """(header, the raw device bytes of every complete chunk, concatenated)."""
+    f, where = _open_input(path)
+    try:
+        sc = _Scanner(f, where)
+        h = sc.header()
+        parts = []
+        while True:
+            rec = sc.next()
+            if rec is None:
+                break
+            if rec[0] == TAG_DATA:
+                parts.append(rec[1][8:])
+        return h, b"".join(parts)
+    finally:
+        if f is not sys.stdin.buffer:
+            f.close()
+
+
 class _Assembler:
     """Turns log records into SensorStreams blocks (decoder + host timing)."""
 

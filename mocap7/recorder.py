@@ -1,0 +1,307 @@
+"""The record loop: configure a flock, stream raw bytes into a log, survive disconnects.
+
+One thread owns the port. Every read goes to the log as one chunk stamped
+with `time.monotonic()` (the bytes exactly as read); a live `fob.Decoder`
+only feeds the status line. Markers: Enter on stdin (or the countdown) ->
+``calibration``; no data for `stall_timeout` s or a vanished port ->
+``gap`` (text: the reason), then the port is reopened every 0.5 s,
+reconfigured, and ``reconnect`` is marked when the stream resumes -- all in
+the same file. SIGINT / SIGTERM / `--duration` stop the stream and close the
+log cleanly (end record with the summary).
+
+Nothing is written before the flock is configured and checked, so a bad port
+or flock leaves no file; a take that never delivered a byte is deleted.
+"""
+from __future__ import annotations
+
+import os
+import select
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+
+from . import __version__, fob, m7log
+from .device import FlockDevice
+from .errors import DeviceError
+from .fileio import check_output_path
+
+STALL_TIMEOUT_S = 2.0
+RETRY_INTERVAL_S = 0.5
+
+
+@dataclass
+class RecordSettings:
+    port: str
+    out: str
+    baud: int = 115200
+    birds: int = 7
+    sites: list = field(default_factory=lambda: ["hip", "chest", "head", "left_hand", "right_hand",
+                                                  "left_foot", "right_foot"])
+    rate_hz: float | None = None
+    full_scale_in: float = 144.0
+    hemisphere: str = "forward"
+    duration: float | None = None
+    meta: dict = field(default_factory=dict)
+    force: bool = False
+    calibrate_countdown: float | None = None
+    reset: bool = True
+    stall_timeout: float = STALL_TIMEOUT_S
+    status_interval: float = 0.5
+
+
+class Recorder:
+    """Run `record()` once; `stop()` (or a signal) ends it cleanly."""
+
+    def __init__(self, cfg: RecordSettings, status=None, stdin=None):
+        self.cfg = cfg
+        self.status = status if status is not None else sys.stderr
+        self.stdin = stdin
+        self._stop = False
+        self.dec = fob.Decoder(cfg.birds, cfg.full_scale_in)
+        self.gaps = 0
+        self.reconnects = 0
+        self.calibrations = 0
+        self.writer = None
+        self.dev = None
+        self._status_shown = False
+
+    # ------------------------------------------------------------ helpers
+    def stop(self, *_):
+        self._stop = True
+
+    def _say(self, msg: str) -> None:
+        if self.status is None:
+            return
+        if self._status_shown and self._tty():
+            self.status.write("\n")
+        self._status_shown = False
+        self.status.write(msg + "\n")
+        self.status.flush()
+
+    def _tty(self) -> bool:
+        try:
+            return self.status.isatty()
+        except (AttributeError, ValueError):
+            return False
+
+    def _status_line(self, t0: float) -> str:
+        c = self.dec.counters
+        el = time.monotonic() - t0
+        fps = c["frames"] / el if el > 0 else 0.0
+        miss = ",".join(str(m) for m in c["missing_records"])
+        return (f"rec {el:7.1f} s  {c['frames']} frames  {fps:6.1f} fr/s  dropouts [{miss}]  "
+                f"resyncs {c['resyncs']}  gaps {self.gaps}  calib {self.calibrations}")
+
+    def _show(self, t0: float) -> None:
+        if self.status is None:
+            return
+        line = self._status_line(t0)
+        if self._tty():
+            self.status.write("\r" + line[:150] + "\x1b[K")
+            self._status_shown = True
+        else:
+            self.status.write(line + "\n")
+        self.status.flush()
+
+    def _header(self, found: dict) -> dict:
+        c = self.cfg
+        return m7log.make_header({
+            "source": "record",
+            "device": {
+                "model": "Ascension Flock of Birds", "model_id": found.get("model_id"),
+                "port": c.port, "baud": c.baud, "birds": c.birds, "addresses": list(range(1, c.birds + 1)),
+                "sites": list(c.sites), "record_format": "POSITION/QUATERNION group mode",
+                "record_bytes": fob.RECORD_BYTES, "full_scale_in": c.full_scale_in,
+                "hemisphere": c.hemisphere, "quaternion_convention": "conjugate-scalar-first",
+                "rate_hz": c.rate_hz, "flock_status": found.get("flock_status"),
+                "extended_range_transmitter": found.get("extended_range_transmitter"),
+            },
+            "take": dict(c.meta),
+            "tool_version": __version__,
+            "t_mono_start": time.monotonic(),
+            "host": os.uname().nodename if hasattr(os, "uname") else None,
+        })
+
+    def _connect(self) -> dict:
+        c = self.cfg
+        dev = FlockDevice(c.port, c.baud, c.birds, c.full_scale_in, c.hemisphere, reset=c.reset)
+        dev.open()
+        try:
+            found = dev.configure(c.rate_hz)
+        except BaseException:
+            dev.close()
+            raise
+        self.dev = dev
+        return found
+
+    def _poll_stdin(self, now: float) -> None:
+        f = self.stdin
+        if f is None:
+            return
+        try:
+            r, _, _ = select.select([f], [], [], 0)
+        except (OSError, ValueError):
+            self.stdin = None
+            return
+        if not r:
+            return
+        try:
+            line = f.readline()
+        except (OSError, ValueError):
+            line = ""
+        if not line:                     # EOF: no more keyboard
+            self.stdin = None
+            return
+        self.writer.marker(now, "calibration", line.strip())
+        self.calibrations += 1
+        self._say(f"calibration pose marked at {now - self._t0:.2f} s")
+
+    # ------------------------------------------------------------ main loop
+    def record(self) -> dict:
+        c = self.cfg
+        if c.out != "-":
+            check_output_path(c.out, force=c.force)
+        if len(c.sites) != c.birds:
+            raise DeviceError(f"--map names {len(c.sites)} sites for {c.birds} birds")
+        found = self._connect()
+        self._say(f"flock on {c.port}: {c.birds} birds, model {found.get('model_id')!r}, "
+                  f"status {found['flock_status'][:2 * c.birds]}")
+        old = {}
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                old[sig] = signal.signal(sig, self.stop)
+            except (ValueError, OSError):     # not in the main thread
+                pass
+        try:
+            return self._run(found)
+        finally:
+            for sig, h in old.items():
+                signal.signal(sig, h)
+            if self.dev is not None:
+                self.dev.close()
+
+    def _run(self, found: dict) -> dict:
+        c = self.cfg
+        try:
+            self.writer = m7log.LogWriter(c.out, self._header(found), force=c.force)
+        except BaseException:
+            self.dev.close()
+            raise
+        w = self.writer
+        t0 = self._t0 = time.monotonic()
+        end = t0 + c.duration if c.duration else None
+        countdown_at = t0 + c.calibrate_countdown if c.calibrate_countdown else None
+        last_count = None
+        self.dev.start_stream()
+        last_data = time.monotonic()
+        last_status = 0.0
+        connected = True
+        total_bytes = 0
+        reason = "stopped"
+        try:
+            while not self._stop:
+                now = time.monotonic()
+                if end is not None and now >= end:
+                    reason = "duration reached"
+                    break
+                if connected:
+                    try:
+                        data = self.dev.read_available(0.05)
+                    except DeviceError as e:
+                        data = b""
+                        self._lost(now, "port vanished", str(e))
+                        connected = False
+                        continue
+                    now = time.monotonic()
+                    if data:
+                        w.write_chunk(now, data)
+                        self.dec.feed(data)
+                        total_bytes += len(data)
+                        last_data = now
+                    elif now - last_data >= c.stall_timeout:
+                        if total_bytes == 0 and self.gaps == 0:
+                            raise DeviceError(f"{c.port}: the flock was configured but sends no data "
+                                              f"({c.stall_timeout:g} s after STREAM)")
+                        self._lost(now, "no data", f"no data for {c.stall_timeout:g} s")
+                        connected = False
+                        continue
+                else:
+                    connected = self._reconnect(end)
+                    if connected:
+                        last_data = time.monotonic()
+                    continue
+                w.sync_if_due()
+                self._poll_stdin(now)
+                if countdown_at is not None:
+                    left = int(countdown_at - now + 0.999)
+                    if left != last_count and left > 0:
+                        self._say(f"calibration pose in {left} ...")
+                        last_count = left
+                    if now >= countdown_at:
+                        w.marker(now, "calibration", "countdown")
+                        self.calibrations += 1
+                        self._say("calibration pose marked (countdown)")
+                        countdown_at = None
+                if now - last_status >= (c.status_interval if self._tty() else max(2.0, c.status_interval)):
+                    self._show(t0)
+                    last_status = now
+        except BaseException:
+            if total_bytes == 0:
+                w.abort()
+            else:
+                w.close({"stopped": "error"})
+            raise
+        if self.dev is not None:
+            self.dev.stop_stream()
+        summary = self.summary(reason, time.monotonic() - t0, total_bytes)
+        w.close(summary)
+        self._say(self.format_summary(summary))
+        return summary
+
+    def _lost(self, now: float, kind: str, text: str) -> None:
+        self.gaps += 1
+        self.writer.marker(now, "gap", text)
+        self.writer.sync()
+        self._say(f"{self.cfg.port}: {text}; marked a gap, reconnecting ...")
+        if self.dev is not None:
+            self.dev.close()
+            self.dev = None
+
+    def _reconnect(self, end) -> bool:
+        """Try to reopen and reconfigure until it works, `end` or stop."""
+        while not self._stop and (end is None or time.monotonic() < end):
+            try:
+                self._connect()
+                self.dev.start_stream()
+            except DeviceError:
+                if self.dev is not None:
+                    self.dev.close()
+                    self.dev = None
+                t = time.monotonic() + RETRY_INTERVAL_S
+                while time.monotonic() < t and not self._stop:
+                    self.writer.sync_if_due()
+                    time.sleep(0.05)
+                continue
+            self.reconnects += 1
+            now = time.monotonic()
+            self.writer.marker(now, "reconnect", f"reconnected to {self.cfg.port}")
+            self._say(f"{self.cfg.port}: reconnected, streaming again")
+            return True
+        return False
+
+    def summary(self, reason: str, elapsed: float, total_bytes: int) -> dict:
+        c = dict(self.dec.counters)
+        return {"stopped": reason, "elapsed_s": round(elapsed, 3), "bytes": total_bytes,
+                "frames": c["frames"], "complete_frames": c["complete_frames"],
+                "missing_records": sum(c["missing_records"]), "missing_per_bird": c["missing_records"],
+                "resyncs": c["resyncs"], "bytes_discarded": c["bytes_discarded"],
+                "gaps": self.gaps, "reconnects": self.reconnects, "calibration_marks": self.calibrations}
+
+    def format_summary(self, s: dict) -> str:
+        rate = s["frames"] / s["elapsed_s"] if s["elapsed_s"] > 0 else 0.0
+        where = "" if self.cfg.out == "-" else f" -> {self.cfg.out}"
+        return (f"recorded {s['frames']} frames in {s['elapsed_s']:.1f} s ({rate:.1f} fr/s), "
+                f"{s['missing_records']} missing records, {s['resyncs']} resyncs, {s['gaps']} gaps, "
+                f"{s['reconnects']} reconnects, {s['calibration_marks']} calibration marks "
+                f"({s['stopped']}){where}")
