@@ -43,15 +43,17 @@ def describe_open_error(port: str, e: BaseException) -> DeviceError:
     """A pyserial / OS error on open -> one clear line."""
     code = _oserror_of(e)
     msg = str(e)
+    if "exclusively lock" in msg:
+        return DeviceError(f"{port}: port busy (another program has it open)")
+    if code == errno.ENOTTY or "Inappropriate ioctl" in msg:
+        return DeviceError(f"{port}: not a serial port")
     if code == errno.ENOENT or (not os.path.exists(port)):
         return DeviceError(f"{port}: no such port")
     if code in (errno.EACCES, errno.EPERM):
         return DeviceError(f"{port}: permission denied (add yourself to the 'dialout' group, "
                            f"or check the device permissions)")
-    if code in (errno.EBUSY, errno.EAGAIN, errno.EWOULDBLOCK) or "exclusively lock" in msg or "busy" in msg:
+    if code in (errno.EBUSY, errno.EAGAIN, errno.EWOULDBLOCK) or "busy" in msg:
         return DeviceError(f"{port}: port busy (another program has it open)")
-    if code == errno.ENOTTY:
-        return DeviceError(f"{port}: not a serial port")
     return DeviceError(f"{port}: cannot open ({msg.splitlines()[0] if msg else type(e).__name__})")
 
 

@@ -100,6 +100,7 @@ class FlockEmulator:
         self.commands: list[str] = []
         self.disconnects = 0
         self.streaming = False
+        self._t_first = None
         self._stop = threading.Event()
         self._thread = None
         self._last_damaged = -10
@@ -245,7 +246,7 @@ class FlockEmulator:
                         self.streaming = True
                         self._t0 = time.monotonic()
                         self._n_stream = 0
-                        if not hasattr(self, "_t_first"):
+                        if self._t_first is None:
                             self._t_first = self._t0
             elif c == ord("B"):
                 self.commands.append("point")
@@ -276,7 +277,6 @@ class FlockEmulator:
         """Serve until `stop()` (or the end of the take with exit_at_end / a disconnect for good)."""
         buf = bytearray()
         period = 1.0 / self.rate_hz
-        stream_time = 0.0      # seconds of streaming so far (for disconnect/stall)
         try:
             while not self._stop.is_set():
                 now = time.monotonic()
@@ -296,18 +296,16 @@ class FlockEmulator:
                 if not self.streaming:
                     continue
                 now = time.monotonic()
-                el = now - self._t0
-                total = stream_time + el
+                total = now - self._t_first          # since the first STREAM (wall clock)
                 if self.disconnect_after is not None and total >= self.disconnect_after:
                     self._disconnect()
-                    stream_time = 0.0
                     buf.clear()
                     if self.master is None:
                         return
                     continue
                 while self.streaming and now >= self._t0 + self._n_stream * period:
                     self._n_stream += 1
-                    t = stream_time + (self._n_stream - 1) * period
+                    t = now - self._t_first
                     if self.stall and self.stall[0] <= t < self.stall[1]:
                         # the frame is held back: shift the schedule
                         self._t0 += period
