@@ -1,0 +1,87 @@
+"""`mocap7 simulate CLIP.bvh -o TAKE.m7`: a synthetic 7-sensor capture plus its ground truth."""
+from __future__ import annotations
+
+import os
+import sys
+
+import click
+
+from .common import STATE, domain_errors, say
+
+#: Clips at least this long get a progress bar (when stderr is a terminal).
+PROGRESS_MIN_FRAMES = 20000
+
+
+def sidecar_path(take: str) -> str | None:
+    """TAKE.m7 -> TAKE.json (None for stdout)."""
+    if take == "-":
+        return None
+    root, ext = os.path.splitext(take)
+    return (root if ext else take) + ".json"
+
+
+@click.command("simulate")
+@click.argument("clip", metavar="CLIP.bvh")
+@click.option("-o", "--output", "take", required=True, metavar="TAKE.m7", help="The log to write ('-' = stdout).")
+@click.option("--truth", metavar="TRUTH.bvh",
+              help="Also write the ground-truth BVH (frame i = sample i, hold and blend included) "
+                   "and TAKE.json (transmitter, mounts, injected faults).")
+@click.option("--raw", metavar="RAW.fob", help="Also write the raw RS-232 byte stream.")
+@click.option("--noise", type=click.Choice(["clean", "realistic", "harsh"]), default="realistic",
+              show_default=True, help="Sensor noise and fault level (docs/simulate.md).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of everything random.")
+@click.option("--rate", "rate_hz", type=float, default=None, metavar="HZ",
+              help="Sample rate (default: the clip's frame rate); the clip is interpolated.")
+@click.option("--calibration-s", type=float, default=2.0, show_default=True, help="T-pose hold, seconds.")
+@click.option("--blend-s", type=float, default=1.0, show_default=True, help="Blend from the T-pose into the clip, seconds.")
+@click.option("--force", is_flag=True, help="Overwrite existing outputs.")
+@domain_errors
+def simulate_cmd(clip: str, take: str, truth: str | None, raw: str | None, noise: str, seed: int,
+                 rate_hz: float | None, calibration_s: float, blend_s: float, force: bool) -> None:
+    """Simulate a Flock of Birds take of a BVH clip: a T-pose hold, a blend,
+    then the clip, seen by 7 sensors (hip, chest, head, hands, feet) with the
+    real unit's frame, 14-bit words, hemisphere flips, range-dependent noise,
+    distortion, spikes, a dropout and bit errors.
+
+    \b
+    mocap7 simulate clip.bvh -o take.m7 --truth truth.bvh
+    mocap7 simulate clip.bvh -o take.m7 --noise harsh --seed 3 --raw take.fob
+    """
+    from mocap7 import bvh
+    from mocap7.fileio import check_output_path
+    from mocap7.simulate import simulate, write_outputs
+
+    side = sidecar_path(take) if truth else None
+    for p in (take, truth, raw, side):
+        if p is not None:
+            check_output_path(p, force=force)
+    motion = bvh.load(clip)
+    kw = dict(noise=noise, seed=seed, rate_hz=rate_hz, calibration_s=calibration_s, blend_s=blend_s,
+              source=os.path.basename(clip))
+    show = (not STATE.quiet and sys.stderr.isatty()
+            and motion.frames * (rate_hz or motion.fps) / motion.fps >= PROGRESS_MIN_FRAMES)
+    if show:
+        with click.progressbar(length=6, label="simulating", file=sys.stderr) as bar:
+            last = [0]
+
+            def progress(stage, done, total):
+                bar.update(done - last[0])
+                last[0] = done
+            res = simulate(motion, progress=progress, **kw)
+            write_outputs(res, take, truth, raw, side, force=force)
+    else:
+        res = simulate(motion, **kw)
+        write_outputs(res, take, truth, raw, side, force=force)
+    n = res.frames
+    say(f"simulated {n} frames ({n / res.rate_hz:.1f} s at {res.rate_hz:.4g} Hz), noise {noise}, "
+        f"seed {seed} -> {take}")
+    if res.cropped_at_range:
+        say(f"the take ends at frame {n} of {res.source_frames}: the actor left the transmitter's "
+            f"range ({res.max_range_m * 100:.0f} cm reached)")
+    say(f"faults: {res.hemisphere_flips} hemisphere-flipped records, {len(res.glitches)} spikes, "
+        f"{len(res.dropouts)} dropouts, {len(res.corrupted_bytes)} corrupted bytes")
+    if side:
+        say(f"wrote {truth} and {side}")
+
+
+COMMANDS = [simulate_cmd]
