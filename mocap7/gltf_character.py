@@ -1,0 +1,604 @@
+"""A user's rigged glTF/GLB as a Character, and animation written onto it.
+
+`load_gltf_character(path, maps=None) -> Character`
+  The skeleton is the skin's joints (the union of the file's skins) with
+  their node hierarchy, plus any plain node lying between two joints. It is
+  *baked* into the solve world:
+    * its zero pose (identity local rotations) is the model's rest pose (the
+      node transforms, normally its bind pose), with every joint frame
+      aligned with the world -- so `offsets` are world-space bone vectors
+      and a rule that turns the zero pose into a T-pose sees an upright
+      model with arms roughly out (or an A-pose);
+    * units are metres (`units_m = 1`): the armature's scale (RobotExpressive:
+      x100 on `RobotArmature`) and rotation (Z-up exports: -90 deg about X)
+      are folded in.
+  Roles and the T-pose come from mocap7.character (names + rules). The
+  Character keeps a `GltfSource` (`character.gltf`) with the parsed file.
+
+`build_on_source(src, motion, character, name, replace_animations)`
+  Motion on the baked skeleton -> node-local TRS of the model's own joints:
+      local_rot = PB^-1 * q * B          (per joint, constant PB, B)
+      local_pos = PB^-1 (t - (PP - A)) / PS
+  with B the joint's rest world rotation, PB / PP / PS the rest world
+  rotation / position / uniform scale of its parent node and A the rest
+  world position of its skeleton parent (0 for a root). Everything else in
+  the file -- meshes, materials, textures, morph targets, other nodes, its
+  animations (unless `replace_animations`) -- is kept; skinned mesh nodes
+  move to the scene root (their transform is ignored by skinning, and the
+  validator asks for it); unused accessors/bufferViews are dropped and the
+  buffer is rebuilt as one (external images embedded).
+
+`GltfAsset`: a small evaluator of any glTF (node world matrices over time
+from an animation, skinned and rigid mesh vertices) for previews and tests.
+"""
+from __future__ import annotations
+
+import copy
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import quat as Q
+from .errors import CharacterError, DataError
+from .gltf import (Packer, _Anim, _const_pos, _const_rot, accessor_array,
+                   node_local_matrix, read_gltf, unit_quats_f32)
+from .skeleton import Skeleton
+
+# extensions whose data references we understand (or that reference none)
+_SAFE_EXT = {"KHR_materials_emissive_strength", "KHR_materials_clearcoat", "KHR_materials_ior",
+             "KHR_materials_sheen", "KHR_materials_specular", "KHR_materials_transmission",
+             "KHR_materials_unlit", "KHR_materials_variants", "KHR_materials_volume",
+             "KHR_materials_iridescence", "KHR_materials_anisotropy", "KHR_materials_dispersion",
+             "KHR_texture_transform", "KHR_mesh_quantization", "KHR_lights_punctual",
+             "KHR_texture_basisu", "EXT_texture_webp", "KHR_draco_mesh_compression",
+             "KHR_animation_pointer", "KHR_materials_pbrSpecularGlossiness"}
+_MIME = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".webp": "image/webp",
+         ".ktx2": "image/ktx2"}
+_SCALE_TOL = 1e-3
+
+
+# ---------------------------------------------------------------- evaluation
+
+def _parents(tree: dict) -> np.ndarray:
+    nodes = tree.get("nodes", [])
+    par = -np.ones(len(nodes), int)
+    for i, n in enumerate(nodes):
+        for c in n.get("children", []):
+            if not (0 <= c < len(nodes)) or par[c] >= 0 or c == i:
+                raise DataError(f"node {i} has a bad child {c} (not a tree)")
+            par[c] = i
+    return par
+
+
+def _topo(par: np.ndarray) -> list[int]:
+    order, seen = [], np.zeros(len(par), bool)
+    kids: dict[int, list[int]] = {}
+    for i, p in enumerate(par):
+        kids.setdefault(int(p), []).append(i)
+    stack = list(reversed(kids.get(-1, [])))
+    while stack:
+        i = stack.pop()
+        if seen[i]:
+            raise DataError("the node hierarchy has a cycle")
+        seen[i] = True
+        order.append(i)
+        stack.extend(reversed(kids.get(i, [])))
+    if not seen.all():
+        raise DataError("the node hierarchy has a cycle")
+    return order
+
+
+def rest_world(tree: dict) -> np.ndarray:
+    """(N, 4, 4) world matrices of every node in its rest (node TRS) pose."""
+    par = _parents(tree)
+    W = np.zeros((len(par), 4, 4))
+    for i in _topo(par):
+        L = node_local_matrix(tree["nodes"][i])
+        W[i] = L if par[i] < 0 else W[par[i]] @ L
+    return W
+
+
+def _decompose(M: np.ndarray, where: str):
+    """Rigid+uniform-scale 4x4 -> (rot (4,), pos (3,), scale). Raises for
+    shear / non-uniform / mirroring scale."""
+    A = M[:3, :3]
+    s = np.linalg.norm(A, axis=0)
+    sm = float(np.mean(s))
+    if sm <= 0 or np.any(np.abs(s - sm) > _SCALE_TOL * sm) or np.linalg.det(A) <= 0:
+        raise CharacterError(f"{where}: non-uniform or mirroring scale is not supported "
+                             f"(scale {np.round(s, 4).tolist()})")
+    R = A / sm
+    return Q.from_matrix(R), M[:3, 3].copy(), sm
+
+
+class GltfAsset:
+    """A parsed glTF with evaluation helpers (float64, metres, Y up)."""
+
+    def __init__(self, tree: dict, buffers: list[bytes], path: str = "glTF"):
+        self.tree = tree
+        self.buffers = buffers
+        self.path = path
+        self.parents = _parents(tree)
+        self.order = _topo(self.parents)
+
+    @classmethod
+    def load(cls, path: str) -> "GltfAsset":
+        tree, bufs, _ = read_gltf(path)
+        return cls(tree, bufs, path)
+
+    def acc(self, i: int) -> np.ndarray:
+        return accessor_array(self.tree, self.buffers, i)
+
+    def animation_index(self, name: str | None = None) -> int | None:
+        anims = self.tree.get("animations", [])
+        if name is None:
+            return len(anims) - 1 if anims else None
+        for i, a in enumerate(anims):
+            if a.get("name") == name:
+                return i
+        have = ", ".join(str(a.get("name", i)) for i, a in enumerate(anims)) or "none"
+        raise DataError(f"{self.path}: no animation named {name!r} (has: {have})")
+
+    def key_times(self, anim: int | None) -> np.ndarray:
+        """The key times of the animation's longest sampler (one frame at 0 without one)."""
+        if anim is None:
+            return np.zeros(1)
+        best = None
+        for s in self.tree["animations"][anim]["samplers"]:
+            if best is None or self.tree["accessors"][s["input"]]["count"] > self.tree["accessors"][best]["count"]:
+                best = s["input"]
+        return self.acc(best)
+
+    def local_trs(self, anim: int | None, times: np.ndarray):
+        """Per node (N) arrays over times (F): translation (F,N,3), rotation
+        (F,N,4 w-first), scale (F,N,3); animated where the animation says so."""
+        F, N = len(times), len(self.tree.get("nodes", []))
+        T = np.zeros((F, N, 3))
+        R = np.zeros((F, N, 4))
+        S = np.ones((F, N, 3))
+        R[..., 0] = 1.0
+        for i, n in enumerate(self.tree.get("nodes", [])):
+            if "matrix" in n:
+                M = node_local_matrix(n)
+                r, p, s = _decompose(M, f"node {i}") if np.linalg.det(M[:3, :3]) > 0 else (Q.IDENTITY, M[:3, 3], 1.0)
+                T[:, i], R[:, i], S[:, i] = p, r, s
+                continue
+            T[:, i] = n.get("translation", [0, 0, 0])
+            R[:, i] = Q.from_xyzw(np.asarray(n.get("rotation", [0, 0, 0, 1]), float))
+            S[:, i] = n.get("scale", [1, 1, 1])
+        if anim is None:
+            return T, R, S
+        a = self.tree["animations"][anim]
+        for c in a["channels"]:
+            tgt = c.get("target", {})
+            if "node" not in tgt or tgt.get("path") not in ("translation", "rotation", "scale"):
+                continue
+            smp = a["samplers"][c["sampler"]]
+            key = self.acc(smp["input"])
+            val = self.acc(smp["output"])
+            interp = smp.get("interpolation", "LINEAR")
+            if interp == "CUBICSPLINE":
+                val = val.reshape(len(key), 3, -1)[:, 1]
+            v = _sample(key, val, times, interp, tgt["path"] == "rotation")
+            if tgt["path"] == "translation":
+                T[:, tgt["node"]] = v
+            elif tgt["path"] == "rotation":
+                R[:, tgt["node"]] = Q.normalize(Q.from_xyzw(v))
+            else:
+                S[:, tgt["node"]] = v
+        return T, R, S
+
+    def world_matrices(self, anim: int | None, times: np.ndarray) -> np.ndarray:
+        """(F, N, 4, 4) node world matrices at `times` (seconds)."""
+        T, R, S = self.local_trs(anim, np.asarray(times, float))
+        L = np.zeros(T.shape[:2] + (4, 4))
+        L[..., :3, :3] = Q.to_matrix(R) * S[..., None, :]
+        L[..., :3, 3] = T
+        L[..., 3, 3] = 1.0
+        W = np.empty_like(L)
+        for i in self.order:
+            p = self.parents[i]
+            W[:, i] = L[:, i] if p < 0 else W[:, p] @ L[:, i]
+        return W
+
+    def joint_nodes(self) -> list[int]:
+        js: set[int] = set()
+        for s in self.tree.get("skins", []):
+            js.update(int(j) for j in s.get("joints", []))
+        return [n for n in self.order if n in js]
+
+    def joint_parents(self, joints: list[int]) -> np.ndarray:
+        pos = {n: k for k, n in enumerate(joints)}
+        out = []
+        for n in joints:
+            p = self.parents[n]
+            while p >= 0 and p not in pos:
+                p = self.parents[p]
+            out.append(pos.get(p, -1))
+        return np.array(out, int)
+
+    def skinned_meshes(self, W: np.ndarray):
+        """All triangle meshes posed by world matrices W (F, N, 4, 4):
+        (F, V, 3) vertices and (T, 3) indices (base shapes, no morphs)."""
+        F = W.shape[0]
+        verts, tris, nv = [], [], 0
+        for i, node in enumerate(self.tree.get("nodes", [])):
+            if "mesh" not in node:
+                continue
+            mesh = self.tree["meshes"][node["mesh"]]
+            skin = self.tree["skins"][node["skin"]] if "skin" in node else None
+            if skin is not None:
+                jn = np.asarray(skin["joints"], int)
+                ibm = (self.acc(skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
+                       if "inverseBindMatrices" in skin else np.broadcast_to(np.eye(4), (len(jn), 4, 4)))
+                JM = W[:, jn] @ ibm                                  # (F, Jn, 4, 4)
+            for prim in mesh.get("primitives", []):
+                if prim.get("mode", 4) != 4 or "POSITION" not in prim.get("attributes", {}):
+                    continue
+                P = self.acc(prim["attributes"]["POSITION"])
+                idx = (self.acc(prim["indices"]).astype(int).reshape(-1, 3) if "indices" in prim
+                       else np.arange(P.shape[0] - P.shape[0] % 3).reshape(-1, 3))
+                Ph = np.concatenate([P, np.ones((P.shape[0], 1))], 1)
+                at = prim["attributes"]
+                if skin is not None and "JOINTS_0" in at and "WEIGHTS_0" in at:
+                    jj = self.acc(at["JOINTS_0"]).astype(int)
+                    ww = self.acc(at["WEIGHTS_0"])
+                    out = np.zeros((F, P.shape[0], 3))
+                    for k in range(jj.shape[1]):
+                        M = JM[:, jj[:, k]]                           # (F, V, 4, 4)
+                        out += ww[None, :, k, None] * np.einsum("fvab,vb->fva", M, Ph)[..., :3]
+                else:
+                    out = np.einsum("fab,vb->fva", W[:, i], Ph)[..., :3]
+                verts.append(out)
+                tris.append(idx + nv)
+                nv += P.shape[0]
+        if not verts:
+            return None, None
+        return np.concatenate(verts, axis=1), np.concatenate(tris)
+
+
+def _sample(key: np.ndarray, val: np.ndarray, t: np.ndarray, interp: str, rot: bool) -> np.ndarray:
+    """Sample keyframes (K,), values (K, C) at times t (F,)."""
+    if len(key) == 1:
+        return np.repeat(val[:1], len(t), 0)
+    i = np.clip(np.searchsorted(key, t, side="right") - 1, 0, len(key) - 2)
+    k0, k1 = key[i], key[i + 1]
+    a = np.clip((t - k0) / np.where(k1 > k0, k1 - k0, 1.0), 0.0, 1.0)
+    if interp == "STEP":
+        return np.where((t >= k1)[:, None], val[i + 1], val[i])
+    if rot:
+        q0 = Q.from_xyzw(val[i])
+        q1 = Q.from_xyzw(val[i + 1])
+        return Q.to_xyzw(Q.slerp(q0, q1, a))
+    return val[i] * (1 - a)[:, None] + val[i + 1] * a[:, None]
+
+
+# ---------------------------------------------------------------- the character
+
+@dataclass
+class GltfSource:
+    """What the writer needs to put a baked-skeleton motion on the file's nodes.
+    Per skeleton joint j (arrays (J, ...)): node index, B rest world rotation,
+    PB / PP / PS rest world rotation / position / scale of the parent node,
+    A rest world position of the skeleton parent (0 for a root)."""
+    path: str
+    tree: dict
+    buffers: list[bytes]
+    base_dir: str
+    nodes: np.ndarray
+    B: np.ndarray
+    PB: np.ndarray
+    PP: np.ndarray
+    PS: np.ndarray
+    A: np.ndarray
+    rest_t: np.ndarray = field(default=None)   # node-local rest translations (J, 3)
+
+
+def _unique_names(tree, nodes) -> list[str]:
+    out, seen = [], set()
+    for n in nodes:
+        nm = str(tree["nodes"][n].get("name") or f"node{n}")
+        base, k = nm, 2
+        while nm in seen:
+            nm = f"{base}_{k}"
+            k += 1
+        seen.add(nm)
+        out.append(nm)
+    return out
+
+
+def bind_world(tree: dict, buffers: list[bytes], par: np.ndarray, order: list[int]) -> np.ndarray:
+    """(N, 4, 4) world matrices of every node in the skin's bind pose.
+
+    A skin joint's bind world matrix is M @ inverse(IBM), M the rest world
+    matrix of a mesh node using that skin (three.js and Blender bind the
+    skin in the mesh's frame; M is the identity for a mesh at the scene
+    root, where the spec's reading applies). A node that no skin binds
+    keeps its rest transform relative to its parent."""
+    Wr = rest_world(tree)
+    bind: dict[int, np.ndarray] = {}
+    mesh_of = {}
+    for i, n in enumerate(tree.get("nodes", [])):
+        if "skin" in n and "mesh" in n:
+            mesh_of.setdefault(int(n["skin"]), i)
+    for si, sk in enumerate(tree.get("skins", [])):
+        if "inverseBindMatrices" not in sk:
+            continue
+        jn = [int(j) for j in sk["joints"]]
+        ibm = _ibm(tree, buffers, sk)
+        if si in mesh_of:
+            M = Wr[mesh_of[si]]
+        else:   # no mesh: anchor the bind pose on the first joint's rest
+            M = Wr[jn[0]] @ ibm[0]
+        for k, j in enumerate(jn):
+            if j not in bind:
+                try:
+                    bind[j] = M @ np.linalg.inv(ibm[k])
+                except np.linalg.LinAlgError:
+                    raise DataError(f"inverse bind matrix {k} of skin {si} is singular") from None
+    W = np.zeros_like(Wr)
+    for i in order:
+        if i in bind:
+            W[i] = bind[i]
+        else:
+            L = node_local_matrix(tree["nodes"][i])
+            W[i] = L if par[i] < 0 else W[par[i]] @ L
+    return W
+
+
+def _ibm(tree, buffers, sk) -> np.ndarray:
+    """A skin's inverse bind matrices as (n, 4, 4) row-major."""
+    acc = accessor_array(tree, buffers, sk["inverseBindMatrices"])
+    if acc.ndim != 2 or acc.shape[1] != 16 or acc.shape[0] < len(sk["joints"]):
+        raise DataError("a skin's inverseBindMatrices accessor is not one MAT4 per joint")
+    return acc.reshape(-1, 4, 4).transpose(0, 2, 1)
+
+
+def skeleton_from_gltf(tree: dict, buffers: list[bytes], path: str = "glTF") -> tuple[Skeleton, GltfSource]:
+    """The baked skeleton of the file's skin joints and the data to undo the baking."""
+    skins = tree.get("skins", [])
+    if not skins:
+        raise CharacterError(f"{path}: no skin (a character needs a rigged, skinned mesh)")
+    par = _parents(tree)
+    order = _topo(par)
+    js: set[int] = set()
+    for s in skins:
+        for j in s.get("joints", []):
+            if not (0 <= int(j) < len(par)):
+                raise DataError(f"{path}: a skin names node {j}, which does not exist")
+            js.add(int(j))
+    if not js:
+        raise CharacterError(f"{path}: its skin has no joints")
+    # add plain nodes lying between two joints
+    extra = set()
+    for j in js:
+        path_up, p = [], par[j]
+        while p >= 0 and p not in js:
+            path_up.append(int(p))
+            p = par[p]
+        if p >= 0:
+            extra.update(path_up)
+    js |= extra
+    nodes = [n for n in order if n in js]
+    pos = {n: k for k, n in enumerate(nodes)}
+    sparents = []
+    for n in nodes:
+        p = par[n]
+        while p >= 0 and p not in pos:
+            p = par[p]
+        sparents.append(pos.get(p, -1))
+    sparents = np.array(sparents, int)
+    W0 = bind_world(tree, buffers, par, order)
+    J = len(nodes)
+    B, P, S = np.zeros((J, 4)), np.zeros((J, 3)), np.zeros(J)
+    PB, PP, PS = np.zeros((J, 4)), np.zeros((J, 3)), np.zeros(J)
+    for k, n in enumerate(nodes):
+        nm = tree["nodes"][n].get("name", f"node {n}")
+        B[k], P[k], S[k] = _decompose(W0[n], f"{path}: joint {nm}")
+        if par[n] >= 0:
+            PB[k], PP[k], PS[k] = _decompose(W0[par[n]], f"{path}: the parent of joint {nm}")
+        else:
+            PB[k], PP[k], PS[k] = Q.IDENTITY, 0.0, 1.0
+    A = np.where(sparents[:, None] >= 0, P[np.maximum(sparents, 0)], 0.0)
+    offsets = P - A
+    skel = Skeleton(_unique_names(tree, nodes), sparents, offsets, units_m=1.0)
+    rest_t = np.array([tree["nodes"][n].get("translation", [0, 0, 0]) if "matrix" not in tree["nodes"][n]
+                       else node_local_matrix(tree["nodes"][n])[:3, 3] for n in nodes], float)
+    src = GltfSource(path, tree, [], "", np.array(nodes, int), B, PB, PP, PS, A, rest_t)
+    return skel, src
+
+
+def load_gltf_character(path: str, maps=None):
+    """A user's .glb/.gltf as a Character whose joints are the file's skin
+    joints (see the module docstring). Raises CharacterError for a file with
+    no skin or no humanoid joints, DataError for a broken file."""
+    tree, buffers, base = read_gltf(path)
+    skel, src = skeleton_from_gltf(tree, buffers, path)
+    src.buffers, src.base_dir = buffers, base
+    name = os.path.splitext(os.path.basename(path))[0]
+    try:
+        from .character import character_from_skeleton
+    except ImportError:      # before character.py lands: names only, rest pose as T-pose
+        from types import SimpleNamespace
+        from .character_names import find_roles
+        ch = SimpleNamespace(skeleton=skel, roles=find_roles(skel, maps), tpose=Q.identity((skel.n,)),
+                             name=name, source=path)
+    else:
+        ch = character_from_skeleton(skel, name, path, maps=maps)
+    ch.gltf = src
+    return ch
+
+
+# ---------------------------------------------------------------- writing onto it
+
+def node_local_motion(src: GltfSource, rotations: np.ndarray, translations: np.ndarray):
+    """Baked-skeleton motion (F,J,4), (F,J,3) metres -> node-local rotations
+    (F,J,4) and translations (F,J,3) of the file's joint nodes."""
+    L = Q.mul(Q.mul(Q.conj(src.PB)[None], rotations), src.B[None])
+    t = Q.rotate(Q.conj(src.PB)[None], translations - (src.PP - src.A)[None]) / src.PS[None, :, None]
+    return L, t
+
+
+def _gc_and_repack(tree: dict, buffers: list[bytes], base_dir: str, path: str):
+    """Drop unused accessors/bufferViews, embed external images, and rebuild
+    one buffer. Returns a Packer positioned after the kept data."""
+    used_ext = set(tree.get("extensionsUsed", []))
+    if "EXT_meshopt_compression" in used_ext:
+        raise DataError(f"{path}: EXT_meshopt_compression is not supported")
+    gc = used_ext <= _SAFE_EXT
+    nacc = len(tree.get("accessors", []))
+    used_acc = set(range(nacc)) if not gc else set()
+    if gc:
+        for m in tree.get("meshes", []):
+            for p in m.get("primitives", []):
+                used_acc.update(p.get("attributes", {}).values())
+                if "indices" in p:
+                    used_acc.add(p["indices"])
+                for t in p.get("targets", []):
+                    used_acc.update(t.values())
+        for s in tree.get("skins", []):
+            if "inverseBindMatrices" in s:
+                used_acc.add(s["inverseBindMatrices"])
+        for a in tree.get("animations", []):
+            for s in a.get("samplers", []):
+                used_acc.update((s["input"], s["output"]))
+    amap = {old: new for new, old in enumerate(sorted(used_acc))}
+    accessors = [tree["accessors"][i] for i in sorted(used_acc)]
+    # images: embed external files
+    for im in tree.get("images", []):
+        uri = im.get("uri")
+        if uri is not None and not uri.startswith("data:"):
+            from urllib.parse import unquote
+            ip = os.path.join(base_dir, unquote(uri))
+            if not os.path.exists(ip):
+                raise DataError(f"{path}: image {uri} is missing (looked for {ip})")
+            with open(ip, "rb") as f:
+                data = f.read()
+            im.pop("uri")
+            im["mimeType"] = im.get("mimeType") or _MIME.get(os.path.splitext(uri)[1].lower(), "image/png")
+            im["_data"] = data
+    nbv = len(tree.get("bufferViews", []))
+    used_bv = set(range(nbv)) if not gc else set()
+    if gc:
+        for a in accessors:
+            if "bufferView" in a:
+                used_bv.add(a["bufferView"])
+            sp = a.get("sparse")
+            if sp:
+                used_bv.update((sp["indices"]["bufferView"], sp["values"]["bufferView"]))
+        for im in tree.get("images", []):
+            if "bufferView" in im:
+                used_bv.add(im["bufferView"])
+        for m in tree.get("meshes", []):
+            for p in m.get("primitives", []):
+                d = p.get("extensions", {}).get("KHR_draco_mesh_compression")
+                if d and "bufferView" in d:
+                    used_bv.add(d["bufferView"])
+    old_views = tree.get("bufferViews", [])
+    new_tree_views: list[dict] = []
+    tree["bufferViews"] = new_tree_views
+    tree["accessors"] = accessors
+    pk = Packer(tree)
+    bmap = {}
+    for old in sorted(used_bv):
+        bv = dict(old_views[old])
+        b = int(bv.get("buffer", 0))
+        if b >= len(buffers):
+            raise DataError(f"{path}: bufferView {old} names buffer {b}, which does not exist")
+        o, n = int(bv.get("byteOffset", 0)), int(bv["byteLength"])
+        data = buffers[b][o:o + n]
+        if len(data) < n:
+            raise DataError(f"{path}: bufferView {old} runs past its buffer (truncated file?)")
+        k = pk.view(data, bv.get("target"))
+        nb = new_tree_views[k]
+        for key in ("byteStride", "name", "extras"):
+            if key in bv:
+                nb[key] = bv[key]
+        bmap[old] = k
+    for a in accessors:
+        if "bufferView" in a:
+            a["bufferView"] = bmap[a["bufferView"]]
+        sp = a.get("sparse")
+        if sp:
+            sp["indices"]["bufferView"] = bmap[sp["indices"]["bufferView"]]
+            sp["values"]["bufferView"] = bmap[sp["values"]["bufferView"]]
+    for im in tree.get("images", []):
+        if "bufferView" in im:
+            im["bufferView"] = bmap[im["bufferView"]]
+        if "_data" in im:
+            im["bufferView"] = pk.view(im.pop("_data"))
+    for m in tree.get("meshes", []):
+        for p in m.get("primitives", []):
+            p["attributes"] = {k: amap[v] for k, v in p.get("attributes", {}).items()}
+            if "indices" in p:
+                p["indices"] = amap[p["indices"]]
+            if "targets" in p:
+                p["targets"] = [{k: amap[v] for k, v in t.items()} for t in p["targets"]]
+            d = p.get("extensions", {}).get("KHR_draco_mesh_compression")
+            if d and "bufferView" in d:
+                d["bufferView"] = bmap[d["bufferView"]]
+    for s in tree.get("skins", []):
+        if "inverseBindMatrices" in s:
+            s["inverseBindMatrices"] = amap[s["inverseBindMatrices"]]
+    for a in tree.get("animations", []):
+        for s in a.get("samplers", []):
+            s["input"], s["output"] = amap[s["input"]], amap[s["output"]]
+    return pk
+
+
+def _skinned_to_root(tree: dict) -> None:
+    par = _parents(tree)
+    scenes = tree.get("scenes") or []
+    for i, n in enumerate(tree.get("nodes", [])):
+        if "skin" not in n or "mesh" not in n or par[i] < 0:
+            continue
+        top = i
+        while par[top] >= 0:
+            top = int(par[top])
+        p = tree["nodes"][par[i]]
+        p["children"] = [c for c in p["children"] if c != i]
+        if not p["children"]:
+            p.pop("children")
+        for s in scenes:
+            if top in s.get("nodes", []):
+                s["nodes"].append(i)
+        for key in ("translation", "rotation", "scale", "matrix"):
+            n.pop(key, None)
+
+
+def build_on_source(src: GltfSource, motion, character, name: str, replace_animations: bool = False):
+    """(tree, blob) of the source file with `motion` as a new animation on its joints."""
+    tree = copy.deepcopy(src.tree)
+    if replace_animations:
+        tree.pop("animations", None)
+    _skinned_to_root(tree)
+    for n in src.nodes:                      # animated nodes must use TRS, not a matrix
+        node = tree["nodes"][int(n)]
+        if "matrix" in node:
+            r, p, sc = _decompose(node_local_matrix(node), f"{src.path}: node {n}")
+            node.pop("matrix")
+            node.update(translation=[float(v) for v in p], rotation=[float(v) for v in Q.to_xyzw(r)],
+                        scale=[sc, sc, sc])
+    pk = _gc_and_repack(tree, src.buffers, src.base_dir, src.path)
+    names = {a.get("name") for a in tree.get("animations", [])}
+    nm, k = name, 2
+    while nm in names:
+        nm = f"{name}_{k}"
+        k += 1
+    L, t = node_local_motion(src, motion.rotations, motion.translations * motion.skeleton.units_m)
+    an = _Anim(pk, motion.frames, motion.frame_time, nm)
+    skel = character.skeleton
+    for j, node in enumerate(src.nodes):
+        tj = t[:, j]
+        if skel.parents[j] < 0 or not np.all(np.abs(tj - src.rest_t[j]) < 1e-6 * max(1.0, 1.0 / src.PS[j])):
+            an.add(int(node), "translation", tj, _const_pos(tj))
+        q = unit_quats_f32(L[:, j])
+        an.add(int(node), "rotation", q, _const_rot(q))
+    tree.setdefault("animations", []).append(an.anim)
+    blob = pk.blob()
+    tree["buffers"] = [{"byteLength": len(blob)}]
+    for key in ("accessors", "bufferViews", "images"):
+        if key in tree and not tree[key]:
+            tree.pop(key)
+    return tree, blob
