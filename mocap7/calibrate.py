@@ -141,54 +141,64 @@ def _stances(pos: np.ndarray, quat: np.ndarray, rate_hz: float, v_max=0.12, w_ma
     return [(int(x), int(y)) for x, y in zip(a, b) if y - x >= min_len]
 
 
+PRIOR_TILT_RAD = np.radians(2.5)   # the transmitter is levelled by eye: Z down to within a few degrees
+FLOOR_SIGMA_M = 0.01               # scatter of a planted foot sensor's height
+STANCE_PITCH_RAD = np.radians(3.0)  # how flat "flat" is between two stances
+
+
 def estimate_up(pos: np.ndarray, quat: np.ndarray, sites, window, rate_hz: float, notes: list):
     """Up (transmitter frame) from the feet over the take, with the
     transmitter's -Z as the prior (it stands roughly level, Z down).
 
-    Evidence: (1) a flat foot at two stances differs by a rotation about the
-    vertical, so the axes of the rotations between the feet's stance
-    orientations and their calibration orientation give up; (2) the stance
-    positions of each foot lie on the floor plane. Solved together as the
-    smallest eigenvector of a 3x3 quadratic form."""
+    Evidence, each weighted by its precision (a least-squares problem whose
+    solution is the smallest eigenvector of a 3x3 form):
+      * the floor: a planted foot's sensor keeps its height, so the stance
+        positions of each foot lie on a plane normal to up (strong when the
+        actor travels: 1 m of travel and 1 cm of scatter fix up to 0.6 deg);
+      * turning: a flat foot at two stances differs by a rotation about the
+        vertical, so the rotation axes between stances give up (strong when
+        the actor turns);
+      * the prior: -Z of the transmitter, good to a few degrees.
+    With neither travel nor turns the prior stands."""
     u0 = np.array([0.0, 0.0, -1.0])
-    M = 1.0 * (np.eye(3) - np.outer(u0, u0))  # prior weight: ~1 rad^2 ... weak
-    prior_w = 1.0
-    M = prior_w * (np.eye(3) - np.outer(u0, u0))
+    M = (np.eye(3) - np.outer(u0, u0)) / PRIOR_TILT_RAD ** 2
     n_rot, n_pos, spread = 0, 0, 0.0
     for side in ("left_foot", "right_foot"):
         k = sites.index(side)
-        a, b = window
-        qc = Q.normalize(np.mean(Q.unroll(quat[a:b, k]), axis=0))
         segs = _stances(pos[:, k], quat[:, k], rate_hz)
-        pts = []
+        pts, qs = [], []
         for (s0, s1) in segs:
             m = (s0 + s1) // 2
             lo, hi = max(s0, m - 3), min(s1, m + 4)
-            qs = Q.normalize(np.mean(Q.unroll(quat[lo:hi, k]), axis=0))
-            rel = Q.mul(qs, Q.conj(qc))  # rotation in the transmitter frame
-            rel = rel * np.sign(rel[0] if rel[0] != 0 else 1.0)
-            v = rel[1:]
-            ang = 2 * np.arcsin(min(np.linalg.norm(v), 1.0))
-            if ang > np.radians(8):
-                # weight grows with the angle (the axis is better defined)
-                w = 400.0 * min(ang, 1.0)
-                vh = v / np.linalg.norm(v)
-                M += w * (np.eye(3) - np.outer(vh, vh))
-                n_rot += 1
+            qs.append(Q.normalize(np.mean(Q.unroll(quat[lo:hi, k]), axis=0)))
             pts.append(np.median(pos[lo:hi, k], axis=0))
-        if len(pts) >= 3:
+        if len(pts) >= 2:
             P = np.array(pts)
             D = P - P.mean(axis=0)
-            # floor points: (d . up)^2 small; sigma ~ 1.5 cm
-            M += np.einsum("ni,nj->ij", D, D) / (0.015 ** 2) * 0.05
+            M += np.einsum("ni,nj->ij", D, D) / FLOOR_SIGMA_M ** 2
             n_pos += len(pts)
-            spread = max(spread, float(np.sqrt(np.linalg.eigvalsh(np.cov(D.T))[-2])) if len(pts) > 2 else 0.0)
-    w_, V = np.linalg.eigh(M)
+            spread = max(spread, float(np.max(np.linalg.norm(D, axis=-1))))
+        # rotations between consecutive stances (and to the first)
+        for i in range(1, len(qs)):
+            for ref in {0, i - 1}:
+                rel = Q.mul(qs[i], Q.conj(qs[ref]))
+                rel = rel if rel[0] >= 0 else -rel
+                v = rel[1:]
+                sh = np.linalg.norm(v)          # sin(angle / 2)
+                if sh < np.sin(np.radians(10) / 2):
+                    continue
+                a_ = v / sh
+                w = (2 * sh) ** 2 / STANCE_PITCH_RAD ** 2 / 4
+                M -= w * np.outer(a_, a_)
+                M += w * np.eye(3)
+                n_rot += 1
+    _, V = np.linalg.eigh(M)
     up = V[:, 0]
     if up @ u0 < 0:
         up = -up
-    src = "feet" if (n_rot or n_pos >= 6) else "prior"
-    notes.append(f"up from {n_rot} stance rotations and {n_pos} stance positions (spread {spread:.2f} m)")
+    src = "feet" if (n_rot or spread > 0.3) else "prior"
+    notes.append(f"up from {n_rot} stance rotations and {n_pos} stance positions (spread {spread:.2f} m), "
+                 f"{np.degrees(np.arccos(np.clip(up @ u0, -1, 1))):.2f} deg from the transmitter's -Z")
     return up / np.linalg.norm(up), src
 
 

@@ -460,23 +460,17 @@ def _solve_limb(sk, a, b, c, target, g_end, grot_T, gpos_T, G, P, set_global, en
     hinge_T = _unit(np.cross(dir1_T, bend_motion))
     D_end = Q.mul(g_end, Q.conj(grot_T[c]))
     u = _unit(target - base)
+    # the paper's normal vector: the limb bends in the plane whose normal is the
+    # hinge axis carried by the end sensor (hand or foot) from the T-pose
+    n = Q.rotate(D_end, np.broadcast_to(hinge_T, (F, 3)))
+    bend_n = np.cross(u, n)
+    w = np.clip(np.linalg.norm(bend_n, axis=-1) / 0.4, 0.0, 1.0)[:, None]
     if kind == "arm":
-        # forearm closest to the hand's long axis: elbow away from the hand's perpendicular part
-        h = Q.rotate(D_end, np.broadcast_to(dir2_T, (F, 3)))
-        h_perp = h - np.sum(h * u, -1, keepdims=True) * u
-        bend = -h_perp
-        w = np.clip(np.linalg.norm(h_perp, axis=-1) / 0.35, 0.0, 1.0)[:, None]
-        # body pole: elbows down and slightly back
-        pole = Q.rotate(D_body, np.broadcast_to(np.array([0.0, -1.0, -0.3]), (F, 3)))
-        pole = pole - np.sum(pole * u, -1, keepdims=True) * u
-        bend = w * _unit(bend) + (1 - w) * _unit(pole)
+        pole = Q.rotate(D_body, np.broadcast_to(np.array([0.0, -1.0, -0.3]), (F, 3)))   # elbows down and back
     else:
-        # the leg's hinge axis on the foot's lateral axis
-        n = Q.rotate(D_end, np.broadcast_to(hinge_T, (F, 3)))
-        bend_n = np.cross(u, n)
-        w = np.clip(np.linalg.norm(bend_n, axis=-1) / 0.5, 0.0, 1.0)[:, None]
-        pole = Q.rotate(D_body, np.broadcast_to(np.array([0.0, 0.0, 1.0]), (F, 3)))
-        bend = w * _unit(bend_n) + (1 - w) * _unit(pole - np.sum(pole * u, -1, keepdims=True) * u)
+        pole = Q.rotate(D_body, np.broadcast_to(np.array([0.0, 0.0, 1.0]), (F, 3)))     # knees forward
+    pole = pole - np.sum(pole * u, -1, keepdims=True) * u
+    bend = w * _unit(bend_n) + (1 - w) * _unit(pole)
     mid, end, psi, ratio = ik.two_bone(base, target, L1, L2, bend, soft=soft, min_angle=np.radians(25))
     reach[name] = float(np.mean(ratio > 1.0))
     D1, D2 = ik.limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T)
@@ -537,3 +531,85 @@ def _foot_lock(p_ankle, g_foot, rate_hz, ankle_T):
     # pin only the horizontal motion fully; keep vertical from the sensor but never below the contact level
     tgt = out * (1 - wgt[:, None]) + anchor * wgt[:, None]
     return tgt, pl
+
+
+# ====================================================================== files
+
+OUTPUT_FORMATS = {".bvh": "bvh", ".glb": "glb", ".gltf": "gltf"}
+
+
+def output_format(path: str, fmt: str | None = None) -> str:
+    """The output format from --format or the extension of -o ('-' is BVH)."""
+    if fmt:
+        f = fmt.lower()
+        if f not in ("bvh", "glb", "gltf"):
+            raise UsageError(f"--format {fmt!r}: expected bvh, glb or gltf")
+        return f
+    if path == "-":
+        return "bvh"
+    import os
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in OUTPUT_FORMATS:
+        raise UsageError(f"{path}: unknown output format (use .bvh, .glb or .gltf)")
+    return OUTPUT_FORMATS[ext]
+
+
+def solve_take(take: str, out: str, character=None, opts: SolveOptions | None = None, *,
+               report_path: str | None = None, name: str | None = None, embed: bool = False,
+               replace_animations: bool = False, force: bool = True, fmt: str | None = None) -> dict:
+    """Read a take (log path or '-'), solve it on `character` (a Character or
+    None for the default) and write `out` (BVH, GLB or glTF by extension;
+    '-' writes BVH to stdout). Outputs are replaced atomically. Returns a
+    summary dict (stable keys: take, output, format, frames, fps,
+    duration_s, calibration_window_s, warnings, report)."""
+    import json
+    import os
+
+    from . import bvh, m7log
+    from .character import default_character
+    from .fileio import atomic_output, check_output_path
+
+    kind = output_format(out, fmt)
+    if out != "-":
+        check_output_path(out, force=force)
+    if report_path and report_path != "-":
+        check_output_path(report_path, force=True)
+    t0 = time.perf_counter()
+    streams = m7log.read_streams(take)
+    t_read = time.perf_counter() - t0
+    ch = character if character is not None else default_character()
+    res = solve_streams(streams, ch, opts)
+    res.report.setdefault("timings_s", {})["read_decode"] = round(t_read, 4)
+    t1 = time.perf_counter()
+    if kind == "bvh":
+        bvh.write(out, res.motion, force=force)
+    else:
+        from .gltf import write_gltf
+        stem = name or (os.path.splitext(os.path.basename(take))[0] if take != "-" else "take")
+        write_gltf(out, res.motion, ch, name=stem, embed=embed, replace_animations=replace_animations,
+                   force=force)
+    res.report["timings_s"]["write"] = round(time.perf_counter() - t1, 4)
+    total = time.perf_counter() - t0
+    res.report["timings_s"]["total"] = round(total, 4)
+    res.report["realtime_factor"] = round(res.motion.frames * res.motion.frame_time / max(total, 1e-9), 1)
+    summary = {
+        "take": take, "output": out, "format": kind, "character": getattr(ch, "name", ""),
+        "frames": res.motion.frames, "fps": round(res.motion.fps, 6),
+        "duration_s": round(res.motion.frames * res.motion.frame_time, 4),
+        "calibration_window_s": res.report["calibration"]["window_s"],
+        "warnings": list(res.report.get("warnings", [])),
+        "report": res.report,
+    }
+    if report_path:
+        data = (json.dumps(res.report, indent=1, sort_keys=True, default=_json_default) + "\n").encode()
+        with atomic_output(report_path, force=True) as f:
+            f.write(data)
+    return summary
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)

@@ -1,0 +1,168 @@
+"""`mocap7 solve`: takes -> BVH or skinned glTF on a character (one take, or a batch)."""
+from __future__ import annotations
+
+import glob
+import json
+import os
+import sys
+
+import click
+
+from .common import STATE, domain_errors, say
+
+
+def _parse_smooth(v: str | None):
+    if v is None:
+        return 6.0
+    if v.lower() in ("off", "none", "0"):
+        return None
+    try:
+        f = float(v)
+    except ValueError:
+        raise click.BadParameter(f"{v!r}: expected a cutoff in Hz or 'off'") from None
+    if f <= 0:
+        raise click.BadParameter(f"{v!r}: the cutoff must be > 0 Hz (or 'off')")
+    return f
+
+
+def _parse_maps(maps):
+    out = {}
+    for m in maps:
+        if "=" not in m:
+            raise click.BadParameter(f"{m!r}: expected role=JointName", param_hint="--map")
+        k, v = m.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def _expand(takes, from_list):
+    paths = []
+    if from_list:
+        paths += [ln.strip() for ln in sys.stdin if ln.strip()]
+    for t in takes:
+        if t != "-" and any(c in t for c in "*?[") and not os.path.exists(t):
+            hits = sorted(glob.glob(t))
+            if not hits:
+                raise click.BadParameter(f"{t!r} matches no file", param_hint="TAKE")
+            paths += hits
+        else:
+            paths.append(t)
+    return paths
+
+
+@click.command("solve")
+@click.argument("takes", nargs=-1, metavar="TAKE.m7...")
+@click.option("-o", "--output", "out", required=True,
+              help="Output file (.bvh, .glb, .gltf; '-' = BVH on stdout), or a directory for many takes.")
+@click.option("--character", "character", default=None, metavar="CHAR",
+              help="Character: a .bvh, .json, .glb/.gltf, or 'default' (the embedded 1.75 m human).")
+@click.option("--map", "maps", multiple=True, metavar="ROLE=JOINT", help="Map a role to a joint name (repeatable).")
+@click.option("--map-file", type=click.Path(dir_okay=False), default=None, help="JSON file of role -> joint name.")
+@click.option("--calibration", default="auto", show_default=True, metavar="auto|marker|START-END",
+              help="The T-pose hold: auto-detected, the record marker, or seconds (e.g. 0-2).")
+@click.option("--from", "from_s", type=click.FloatRange(min=0), default=None, help="Cut: first second written.")
+@click.option("--to", "to_s", type=click.FloatRange(min=0), default=None, help="Cut: last second written.")
+@click.option("--fps", type=click.FloatRange(min=0, min_open=True), default=None, help="Resample the output to N frames/s.")
+@click.option("--smooth", default=None, metavar="HZ|off", help="Zero-phase low-pass cutoff [default: 6 Hz].")
+@click.option("--no-foot-lock", is_flag=True, help="Do not pin planted feet.")
+@click.option("--report", "report", default=None, metavar="REPORT.json", help="Write the solve report (JSON).")
+@click.option("--json", "as_json", is_flag=True, help="One JSON summary object on stdout (not with -o -).")
+@click.option("--format", "fmt", type=click.Choice(["bvh", "glb", "gltf"]), default=None,
+              help="Output format for a directory of outputs (default: from the extension, or bvh).")
+@click.option("--name", default=None, help="glTF animation name (default: the take's name).")
+@click.option("--embed", is_flag=True, help="glTF: embed the buffer in the .gltf.")
+@click.option("--replace-animations", is_flag=True, help="glTF character: drop its own animations.")
+@click.option("-j", "--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Parallel processes for many takes.")
+@click.option("--from-list", is_flag=True, help="Read take paths from stdin, one per line.")
+@click.option("--scheduler", default=None, metavar="ADDRESS", help="Send the takes to a Dask scheduler (mocap7[dask]).")
+@domain_errors
+def solve_cmd(takes, out, character, maps, map_file, calibration, from_s, to_s, fps, smooth, no_foot_lock,
+              report, as_json, fmt, name, embed, replace_animations, jobs, from_list, scheduler):
+    """Filter, calibrate and solve takes into animation on a character.
+
+    \b
+    mocap7 solve take01.m7 -o take01.bvh
+    mocap7 solve take01.m7 --character hero.glb -o take01.glb
+    mocap7 record ... -o - | mocap7 solve - -o - > take.bvh
+    mocap7 solve session/*.m7 -o out/ --jobs 2
+    """
+    from mocap7 import batch
+    from mocap7.solve import SolveOptions, solve_take
+
+    cfg = STATE.config or {}
+    character = character or cfg.get("character")
+    fmt = fmt or cfg.get("format")
+    if fmt and out != "-" and not (os.path.isdir(out) or out.endswith(os.sep)) and len(takes) <= 1 and not from_list:
+        ext = os.path.splitext(out)[1].lower().lstrip(".")
+        if ext and ext != fmt:
+            raise click.BadParameter(f"--format {fmt} but the output is {out}", param_hint="--format")
+    smooth_hz = _parse_smooth(smooth)
+    m = _parse_maps(maps)
+    if from_s is not None and to_s is not None and to_s <= from_s:
+        raise click.BadParameter("--to must be after --from", param_hint="--to")
+    opts = dict(calibration=calibration, smooth_hz=smooth_hz, foot_lock=not no_foot_lock,
+                from_s=from_s, to_s=to_s, fps=fps)
+    paths = _expand(takes, from_list)
+    if not paths:
+        raise click.UsageError("no take given (TAKE.m7, '-' for stdin, or --from-list)")
+    many = len(paths) > 1 or os.path.isdir(out) or out.endswith(os.sep) or from_list
+    if not many:
+        from mocap7.character import load_character
+        ch = load_character(character, m or None, map_file)
+        s = solve_take(paths[0], out, ch, SolveOptions(**opts), report_path=report, name=name,
+                       embed=embed, replace_animations=replace_animations, fmt=fmt)
+        for w in s["warnings"]:
+            say(f"mocap7: warning: {w}")
+        if as_json:
+            click.echo(json.dumps(s, sort_keys=True, default=str))
+        elif out != "-":
+            say(f"{paths[0]}: {s['frames']} frames at {s['fps']:g} fps -> {out} "
+                f"({s['report']['timings_s']['total']:.2f} s)")
+        return
+    # ---- batch
+    if out == "-":
+        raise click.BadParameter("many takes need an output directory, not '-'", param_hint="-o")
+    if "-" in paths:
+        raise click.BadParameter("'-' (stdin) is one take; use --from-list to read paths from stdin")
+    os.makedirs(out, exist_ok=True) if not os.path.exists(out) else None
+    if not os.path.isdir(out):
+        raise click.BadParameter(f"{out} is not a directory", param_hint="-o")
+    fmt = fmt or "bvh"
+    plan = batch.plan(paths, out, fmt, character=character, maps=m, map_file=map_file, options=opts,
+                      embed=embed, replace_animations=replace_animations)
+    if report:
+        say("mocap7: warning: --report is per take; in a batch each take's report is written beside its output")
+        for j in plan:
+            j.report = os.path.splitext(j.output)[0] + ".report.json"
+    show = not STATE.quiet and sys.stderr.isatty()
+    bar = click.progressbar(length=len(plan), label="solving", file=sys.stderr) if show else None
+    done = []
+
+    def on_done(r):
+        done.append(r)
+        if bar is not None:
+            bar.update(1)
+        elif not STATE.quiet and not as_json:
+            pass
+
+    if bar is not None:
+        with bar:
+            results = batch.run_batch(plan, workers=jobs, scheduler=scheduler, on_done=on_done)
+    else:
+        results = batch.run_batch(plan, workers=jobs, scheduler=scheduler, on_done=on_done)
+    summ = batch.summary(results)
+    if as_json:
+        click.echo(json.dumps(summ, sort_keys=True, default=str))
+    else:
+        w = max(len(os.path.basename(r["take"])) for r in results)
+        click.echo(f"{'take':<{w}}  {'status':<6}  {'frames':>7}  {'s':>6}  output / error")
+        for r in results:
+            st = "ok" if r["ok"] else "FAILED"
+            click.echo(f"{os.path.basename(r['take']):<{w}}  {st:<6}  {r['frames']:>7}  {r['seconds']:>6.2f}  "
+                       f"{r['output'] if r['ok'] else r['error']}")
+        click.echo(f"{summ['ok']} of {summ['takes']} takes solved, {summ['failed']} failed")
+    if summ["failed"]:
+        sys.exit(1)
+
+
+COMMANDS = [solve_cmd]
