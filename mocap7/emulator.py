@@ -136,12 +136,12 @@ class FlockEmulator:
                 pass
 
     # ------------------------------------------------------------ data
-    def _frame_bytes(self, i: int) -> bytes:
+    def _frame_bytes(self, i: int, inject: bool = True) -> bytes:
         """Frame i with missing birds removed and faults injected (recorded in self.faults)."""
         fr = self.frames[i]
         if self.garbage:
             return self.rng.integers(0, 256, len(fr), dtype=np.uint8).tobytes()
-        if not (self.missing or self.bit_errors or self.drop_bytes):
+        if not (self.missing or ((self.bit_errors or self.drop_bytes) and inject)):
             return fr
         b = np.frombuffer(fr, np.uint8)
         starts = list(np.flatnonzero(b & 0x80)) + [len(fr)]
@@ -150,14 +150,14 @@ class FlockEmulator:
             seg = fr[s:nxt]
             rec = bytearray(seg[:fob.RECORD_BYTES])
             junk = seg[fob.RECORD_BYTES:]
-            self._records_seen += 1
+            self._records_seen += 1 if inject else 0
             if len(rec) < fob.RECORD_BYTES:
                 out += rec + junk
                 continue
             if rec[14] in self.missing:
                 continue
             bird = int(rec[14]) - 1
-            can = self._records_seen - self._last_damaged > 2
+            can = inject and self._records_seen - self._last_damaged > 2
             if can and self.bit_errors and self.rng.random() < self.bit_errors:
                 byte = int(self.rng.integers(0, fob.RECORD_BYTES))
                 bit = int(self.rng.integers(0, 8))
@@ -251,8 +251,13 @@ class FlockEmulator:
             elif c == ord("B"):
                 self.commands.append("point")
                 del buf[:1]
-                if self.k < len(self.frames) and not self.silent:
-                    self._send_frame()
+                if self.k < len(self.frames) and not self.silent and self.master is not None:
+                    # the current measurement; the take does not advance (a real
+                    # flock's POINT costs no streamed sample)
+                    try:
+                        os.write(self.master, self._frame_bytes(self.k, inject=False))
+                    except OSError:
+                        pass
             else:
                 self.commands.append(f"cmd {chr(c) if 32 <= c < 127 else hex(c)}")
                 del buf[:1]
