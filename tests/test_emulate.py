@@ -102,8 +102,8 @@ def test_injected_faults_match_decoder_counters(emu, kind):
     faults = [f for f in e.faults if f["frame"] < sent]
     detectable = sorted((f["frame"], f["bird"]) for f in faults if f["kind"] != "silent")
     assert len(detectable) > 5
-    # the log starts at frame 0 (no POINT was sent first): frame indices line up
-    assert valid.shape[0] == sent
+    # frame indices line up; the final POINT adds the current frame (uncounted, clean)
+    assert valid.shape[0] == sent + 1 and valid[-1].all()
     assert sorted(map(tuple, np.argwhere(~valid).tolist())) == detectable
     assert sum(c["missing_records"]) == len(detectable)
     assert c["resyncs"] == len(detectable)
