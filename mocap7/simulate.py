@@ -43,6 +43,8 @@ RANGE_LIMIT_M = 132 * INCH
 STAND_HEIGHT_M = 1.0
 FLOOR_Y = 0.0            # metres, world (the clips' floor)
 STAND_BESIDE_M = (0.40, 0.80)
+MAX_ALONG_M = 2.9          # the stand is at most this far along the path from the start
+HOLD_RANGE_M = 0.9 * RANGE_LIMIT_M   # the calibration hold stays well within range
 
 #: Noise levels of `--noise`. Per-axis standard deviations are at 1 m range
 #: and grow with the square of the range (r / 1 m)^2.
@@ -339,23 +341,28 @@ def sensor_poses(skel, grot, gpos, mounts, sites=SITES):
 
 # ---------------------------------------------------------------- the transmitter
 
-def place_transmitter(hips_xz: np.ndarray, tilt_deg: float, rng, floor_y: float = 0.0):
+def place_transmitter(hips_xz: np.ndarray, tilt_deg: float, rng, floor_y: float = 0.0,
+                      hold_pts: np.ndarray | None = None):
     """A stand 1 m high, 40-80 cm beside the path, facing it, tilted up to tilt_deg.
 
     hips_xz: (F, 2) metres, the actor's path (world x, z); floor_y: metres.
+    hold_pts: (N, 3) metres, the sensors during the calibration hold; the
+    stand goes where all of them are well within range.
     Returns (position (3,), R (3, 3) columns = transmitter axes in world)."""
     c = hips_xz.mean(axis=0)
     u, sv, vt = np.linalg.svd(hips_xz - c, full_matrices=False)
     spread = sv[0] / math.sqrt(max(len(hips_xz), 1))
     best = None
-    for _ in range(20):
+    for _ in range(40):
         beside = rng.uniform(*STAND_BESIDE_M)
         if spread > 0.3:
             ax = vt[0]
             s = (hips_xz - c) @ ax
             start = s[0]
-            a = start + rng.uniform(0.0, 0.8) * (0.5 * (s.min() + s.max()) - start)
-            k = int(np.argmin(np.abs(s - a)))
+            toward_mid = 0.5 * (s.min() + s.max()) - start
+            along = rng.uniform(0.0, 0.8) * toward_mid
+            along = float(np.clip(along, -MAX_ALONG_M, MAX_ALONG_M))
+            k = int(np.argmin(np.abs(s - (start + along))))
             base = hips_xz[k]
             side = np.array([-ax[1], ax[0]]) * rng.choice([-1.0, 1.0])
         else:
@@ -365,6 +372,11 @@ def place_transmitter(hips_xz: np.ndarray, tilt_deg: float, rng, floor_y: float 
         pos = base + beside * side
         dmin = float(np.min(np.linalg.norm(hips_xz - pos, axis=1)))
         score = abs(dmin - beside) if dmin >= STAND_BESIDE_M[0] else 10.0 + STAND_BESIDE_M[0] - dmin
+        if hold_pts is not None:
+            p3 = np.array([pos[0], floor_y + STAND_HEIGHT_M, pos[1]])
+            reach = float(np.max(np.linalg.norm(hold_pts - p3, axis=-1)))
+            if reach > HOLD_RANGE_M:
+                score += 100.0 + reach
         if best is None or score < best[0]:
             best = (score, pos)
         if score < 0.02:
@@ -395,7 +407,7 @@ class _Field:
         lam = rng.uniform(1.5, 4.0, size=(waves, 1))
         self.k = 2 * math.pi * k / lam
         self.phase = rng.uniform(0, 2 * math.pi, size=waves)
-        self.amp = rng.normal(size=(waves, 3)) * math.sqrt(2.0 / waves) * 0.6
+        self.amp = rng.normal(size=(waves, 3)) * math.sqrt(2.0 / waves) * 0.36
 
     def __call__(self, p):
         arg = p @ self.k.T + self.phase
@@ -502,7 +514,8 @@ def simulate(motion: Motion, noise: str = "realistic", seed: int = 0, rate_hz: f
     step("sensors", 2)
     h = ch.roles["hips"]
     hips = gpos[:, h] * skel.units_m
-    T, R = place_transmitter(hips[:, [0, 2]], par["tilt_deg"], rng_tx, FLOOR_Y)
+    T, R = place_transmitter(hips[:, [0, 2]], par["tilt_deg"], rng_tx, FLOOR_Y,
+                             hold_pts=sp[:max(H, 1)].reshape(-1, 3))
     qR = Q.from_matrix(R)
 
     # range crop
