@@ -107,8 +107,14 @@ def find_tpose(pos: np.ndarray, sites, rate_hz: float, min_s: float = 0.6) -> tu
     feet = [sites.index("left_foot"), sites.index("right_foot")]
     span = np.linalg.norm(pos[:, lh] - pos[:, rh], axis=-1)
     height = np.linalg.norm(pos[:, head] - 0.5 * (pos[:, feet[0]] + pos[:, feet[1]]), axis=-1)
-    vel = np.linalg.norm(np.gradient(pos, axis=0), axis=-1) * rate_hz  # (F, S) m/s
-    still = np.max(vel, axis=1) < 0.08
+    # still: every sensor's positions within a 0.5 s window scatter by < 2.5 cm
+    # (robust to the tracker's noise, which grows with range)
+    from scipy.ndimage import uniform_filter1d
+    n = max(3, int(round(0.5 * rate_hz)))
+    m1 = uniform_filter1d(pos, n, axis=0, mode="nearest")
+    m2 = uniform_filter1d(pos * pos, n, axis=0, mode="nearest")
+    sd = np.sqrt(np.maximum(np.sum(m2 - m1 * m1, axis=-1), 0.0))   # (F, S) metres
+    still = np.max(sd, axis=1) < 0.025
     # arms spread: span at least 80 % of the body height (a T-pose's span ~ height)
     spread = span > 0.8 * height
     # hands at the level of the chest line: hand-to-hand line roughly perpendicular to hip->head

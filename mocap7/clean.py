@@ -87,55 +87,87 @@ def _last_valid_index(valid: np.ndarray) -> np.ndarray:
     return out
 
 
-def repair_hemisphere(pos: np.ndarray, valid: np.ndarray, hip: int, report: dict) -> np.ndarray:
-    """Undo the device's p -> -p hemisphere flips. pos (F, S, 3), valid (F, S)."""
+def _parity(pos: np.ndarray, valid: np.ndarray):
+    """Continuity branch of each sample relative to the first of its stretch.
+
+    A sample whose dot product with the last good sample of the same sensor
+    is negative (and that is nearer to minus it) is on the other branch: the
+    device reported -p. Returns (sign (F, S) of +-1, flips (F, S) bool,
+    segment id (F, S): stretches split by gaps of more than 3 missing
+    samples, across which the branch is not carried)."""
     F, S, _ = pos.shape
     prev = _last_valid_index(valid)
     has_prev = prev >= 0
     pp = np.take_along_axis(pos, np.maximum(prev, 0)[:, :, None], axis=0)
-    dot = np.sum(np.nan_to_num(pos) * np.nan_to_num(pp), axis=-1)
-    same = np.linalg.norm(pos - pp, axis=-1)
-    flip_d = np.linalg.norm(pos + pp, axis=-1)
-    flip = valid & has_prev & (dot < 0) & (flip_d < same)
+    p = np.nan_to_num(pos)
+    pp = np.nan_to_num(pp)
+    dot = np.sum(p * pp, axis=-1)
+    same = np.linalg.norm(p - pp, axis=-1)
+    other = np.linalg.norm(p + pp, axis=-1)
+    gap = np.arange(F)[:, None] - prev
+    new_seg = valid & (~has_prev | (gap > 4))
+    flip = valid & has_prev & ~new_seg & (dot < 0) & (other < same)
     parity = np.cumsum(flip, axis=0) % 2
-    sign = np.where(parity == 1, -1.0, 1.0)
-    out = pos * sign[:, :, None]
-    # absolute branch per sensor and per stretch: the body must be whole.
-    # Choose, for the hip, the branch whose head-above-hip is consistent later;
-    # here: for every other sensor, per frame, the branch closer to the hip.
-    hp = out[:, hip]
-    hp_f = _ffill(hp, valid[:, hip])
-    fixes = 0
-    for k in range(S):
-        if k == hip:
-            continue
-        d_keep = np.linalg.norm(out[:, k] - hp_f, axis=-1)
-        d_flip = np.linalg.norm(-out[:, k] - hp_f, axis=-1)
-        bad = valid[:, k] & (d_flip + 0.3 < d_keep)
-        fixes += int(bad.sum())
-        out[bad, k] = -out[bad, k]
-    report["hemisphere_flips"] = int(flip.sum())
-    report["hemisphere_branch_fixes"] = fixes
+    seg = np.cumsum(new_seg, axis=0)
+    return np.where(parity == 1, -1.0, 1.0), flip, seg
+
+
+def _seg_choose(seg: np.ndarray, valid: np.ndarray, cost_keep: np.ndarray, cost_flip: np.ndarray) -> np.ndarray:
+    """Per stretch, +1 where keeping the branch costs less in sum, else -1 (per frame)."""
+    out = np.ones(seg.shape[0])
+    for g in np.unique(seg[valid]):
+        m = valid & (seg == g)
+        out[m] = 1.0 if np.nansum(cost_keep[m]) <= np.nansum(cost_flip[m]) else -1.0
     return out
 
 
-def choose_hip_branch(pos: np.ndarray, valid: np.ndarray, sites, report: dict) -> np.ndarray:
-    """The device cannot tell the whole body at p from one at -p: pick the
-    branch where the head is above the feet along the transmitter's -Z
-    (the transmitter stands roughly level, Z down)."""
-    try:
-        h, lf, rf = sites.index("head"), sites.index("left_foot"), sites.index("right_foot")
-    except ValueError:
-        return pos
-    m = valid[:, h] & valid[:, lf] & valid[:, rf]
-    if not np.any(m):
-        return pos
-    feet = 0.5 * (pos[m, lf] + pos[m, rf])
-    up = -(pos[m, h] - feet)[:, 2]
-    if np.median(up) < 0:
-        report["whole_body_flipped"] = True
-        return -pos
-    return pos
+def repair_hemisphere(pos: np.ndarray, valid: np.ndarray, sites, report: dict) -> np.ndarray:
+    """Undo the device's p -> -p hemisphere flips. pos (F, S, 3) transmitter
+    frame (Z down), valid (F, S).
+
+    Continuity gives each sensor's branch up to one sign per stretch; that
+    sign is chosen so the body is whole and upright, sensor by sensor, from
+    the most decisive evidence: feet below the transmitter (it stands about
+    1 m high), the head above it, the hip near head and feet, the chest and
+    hands near the hip (a sensor right beside the transmitter is near the
+    hip on both branches, so the choice is summed over the whole stretch)."""
+    sign, flip, seg = _parity(pos, valid)
+    out = pos * sign[:, :, None]
+    S = pos.shape[1]
+    idx = {s: i for i, s in enumerate(sites)}
+    resolved: dict[int, np.ndarray] = {}
+
+    def fix(k, keep_cost, flip_cost):
+        g = _seg_choose(seg[:, k], valid[:, k], keep_cost, flip_cost)
+        out[:, k] *= g[:, None]
+        resolved[k] = _ffill(out[:, k], valid[:, k]) if np.any(valid[:, k]) else out[:, k]
+
+    for name in ("left_foot", "right_foot"):
+        if name in idx:
+            z = out[:, idx[name], 2]
+            fix(idx[name], np.maximum(-z, 0), np.maximum(z, 0))     # feet: z > 0 (below)
+    if "head" in idx:
+        z = out[:, idx["head"], 2]
+        fix(idx["head"], np.maximum(z, 0), np.maximum(-z, 0))       # head: z < 0 (above)
+
+    order = (("hip", ("head", "left_foot", "right_foot"), 1.0),
+             ("chest", ("hip", "head"), 0.6),
+             ("left_hand", ("hip", "chest", "head"), 0.9),
+             ("right_hand", ("hip", "chest", "head"), 0.9))
+    for name, refs, reach in order:
+        if name not in idx:
+            continue
+        refs = [idx[r] for r in refs if r in idx and idx[r] in resolved]
+        if not refs:
+            continue
+        k = idx[name]
+        p = np.nan_to_num(out[:, k])
+        ck = sum(np.maximum(np.linalg.norm(p - resolved[r], axis=-1) - reach, 0) for r in refs)
+        cf = sum(np.maximum(np.linalg.norm(-p - resolved[r], axis=-1) - reach, 0) for r in refs)
+        fix(k, ck, cf)
+    report["hemisphere_flips"] = int(flip.sum())
+    report["hemisphere_stretches"] = int(sum(len(np.unique(seg[valid[:, k], k])) for k in range(S)))
+    return out
 
 
 def _ffill(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -259,8 +291,7 @@ def clean(s: SensorStreams, *, smooth_hz: float | None = 6.0, max_fill_s: float 
     hip = s.sites.index("hip") if "hip" in s.sites else 0
     pos = np.where(valid[..., None], s.pos, np.nan)
     quat = np.where(valid[..., None], s.quat, np.nan)
-    pos = repair_hemisphere(pos, valid, hip, report)
-    pos = choose_hip_branch(pos, valid, list(s.sites), report)
+    pos = repair_hemisphere(pos, valid, list(s.sites), report)
     # quaternion sign continuity over valid samples
     qf = _ffill_all(quat, valid)
     quat = Q.unroll(qf, axis=0)
