@@ -1,0 +1,139 @@
+"""The rule T-pose against the real thing: frame 0 of each shared capture's
+truth BVH is an independent generator's T-pose of the Bandai-Namco rig
+(skips without ../shared).
+
+What agrees (measured on the 12 shared captures): every joint position to
+1e-4 cm except the feet; the global rotations of hips, spine, chest, neck,
+head, clavicles, upper arms, thighs and shanks to < 0.6 deg. What the
+generator takes from each clip instead of the rig (so the rule cannot
+match it): the forearm's twist (the clip's first-frame pronation, up to
+41 deg; the hand follows it) and, for clips without a clean flat stance
+(dash), the foot pitch and toes (up to 17 deg, toes joint 1.5 cm)."""
+from __future__ import annotations
+
+import glob
+import json
+
+import numpy as np
+import pytest
+
+from mocap7 import bvh
+from mocap7 import quat as Q
+from mocap7.character import character_from_skeleton, load_character
+from mocap7.character_tpose import find_profile
+from mocap7.skeleton import fk
+
+RIGID = ["Hips", "Spine", "Chest", "Neck", "Head", "Shoulder_L", "Shoulder_R", "UpperArm_L", "UpperArm_R",
+         "UpperLeg_L", "UpperLeg_R", "LowerLeg_L", "LowerLeg_R"]
+
+
+def _truths(shared):
+    d = shared("data", "captures")
+    files = sorted(glob.glob(str(d / "*.truth.bvh")))
+    if not files:
+        pytest.skip("no truth BVHs in ../shared/data/captures")
+    return files
+
+
+def _compare(path):
+    m = bvh.load(path)
+    s = m.skeleton
+    ch = character_from_skeleton(s)
+    gt, pt = fk(s, m.rotations[:1], m.translations[:1])
+    gt, pt = gt[0], pt[0]
+    g, p = ch.tpose_fk()
+    h = ch.roles["hips"]
+    # the truth faces the clip's start heading: take out one yaw
+    dq = Q.mul_inv(gt[h], g[h])
+    f = Q.rotate(dq, np.array([0, 0, 1.0]))
+    qy = Q.from_axis_angle(np.array([0, 1.0, 0]), np.arctan2(f[0], f[2]))
+    g2 = Q.mul(qy[None], g)
+    p2 = Q.rotate(qy[None], p - p[h]) + pt[h]
+    dpos = np.linalg.norm(p2 - pt, axis=1)
+    dang = np.degrees(Q.angle_between(g2, gt))
+    return s, ch, dpos, dang, pt, g2, gt
+
+
+def test_rule_tpose_matches_the_truth_frame0(shared):
+    worst_pos = {}
+    for f in _truths(shared):
+        s, ch, dpos, dang, pt, g2, gt = _compare(f)
+        body = [j for j in range(1, s.n)]          # joint_Root is the clip's world origin
+        for j in body:
+            n = s.names[j]
+            if n.startswith(("Foot_", "Toes_")):
+                continue
+            assert dpos[j] < 1e-3, f"{f}: {n} {dpos[j]:.4f} cm from the truth"
+            worst_pos[n] = max(worst_pos.get(n, 0.0), dpos[j])
+        for n in RIGID:
+            # a wrong twist here is a wrong elbow/knee bend in every solved frame
+            assert dang[s.index(n)] < 0.6, f"{f}: {n} {dang[s.index(n)]:.2f} deg from the truth"
+        # feet within 2 cm even where the generator read the clip's own stance
+        for n in ("Foot_L", "Foot_R", "Toes_L", "Toes_R"):
+            assert dpos[s.index(n)] < 2.0
+        # the hips height above the floor the truth stands on (y = 0)
+        hy = ch.tpose_fk()[1][ch.roles["hips"], 1] - ch.floor_y
+        assert abs(hy - pt[ch.roles["hips"], 1]) < 1.0
+    assert worst_pos
+
+
+def test_feet_match_on_walks(shared):
+    # clips with a clean flat stance: the profile's flat foot is the truth's
+    n_checked = 0
+    for f in _truths(shared):
+        if not any(k in f for k in ("walk_normal", "kick_normal", "slash_normal", "bow_tired", "guide_proud")):
+            continue
+        s, ch, dpos, dang, pt, g2, gt = _compare(f)
+        for n in ("Foot_L", "Foot_R"):
+            assert dang[s.index(n)] < 1.0, f"{f}: {n} {dang[s.index(n)]:.2f} deg"
+        for n in ("Toes_L", "Toes_R"):
+            assert dpos[s.index(n)] < 0.01
+        n_checked += 1
+    assert n_checked
+
+
+def test_forearm_differs_only_by_a_twist(shared):
+    """The truth's forearms differ from the rule's by a pure twist about the
+    bone (the clip's own pronation): the bone points the same way and the
+    upper arm, which carries the elbow hinge, is the same, so the elbow
+    bends the same way."""
+    for f in _truths(shared):
+        s, ch, dpos, dang, pt, g2, gt = _compare(f)
+        for side in ("L", "R"):
+            fa = s.index(f"LowerArm_{side}")
+            bone = s.offsets[s.index(f"Hand_{side}")]
+            rv = Q.to_rotvec(Q.inv_mul(g2[fa], gt[fa]))      # in the forearm's frame
+            along = abs(rv @ bone) / np.linalg.norm(bone)
+            across = np.linalg.norm(rv - (rv @ bone) * bone / (bone @ bone))
+            assert np.degrees(across) < 0.2, f"{f}: forearm {side} off its bone by {np.degrees(across):.2f} deg"
+            assert np.degrees(along) < 45.0
+            assert dang[s.index(f"UpperArm_{side}")] < 0.1
+
+
+def test_profile_matches_the_shared_rig(shared):
+    clip = shared("data", "bandai-namco-1", "dataset-1_walk_normal_001.bvh")
+    ch = load_character(str(clip))
+    assert ch.info["source"].startswith("rig profile bandai-namco-1")
+    assert find_profile(ch.skeleton, ch.roles)["name"] == "bandai-namco-1"
+    # the Bandai zero pose is not a T-pose; the rule's is: arms out, legs down
+    g, p = ch.tpose_fk()
+    r = ch.roles
+    assert p[r["left_hand"], 0] - p[r["left_upper_arm"], 0] > 40
+    assert abs(p[r["left_hand"], 1] - p[r["left_upper_arm"], 1]) < 0.01
+    assert abs(p[r["left_foot"], 0] - p[r["left_upper_leg"], 0]) < 0.01
+    assert 1.5 < ch.height_m < 1.8
+    assert ch.hip_height_m == pytest.approx(0.918, abs=0.01)
+
+
+def test_capture_settings_name_the_same_bones(shared):
+    # the captures' mounts are on bones the roles find
+    d = shared("data", "captures")
+    js = sorted(glob.glob(str(d / "*.json")))
+    if not js:
+        pytest.skip("no capture settings")
+    meta = json.loads(open(js[0]).read())
+    s, ch, *_ = _compare(js[0].replace(".json", ".truth.bvh"))
+    site_role = {"hip": "hips", "chest": "chest", "head": "head", "left_hand": "left_hand",
+                 "right_hand": "right_hand", "left_foot": "left_foot", "right_foot": "right_foot"}
+    for site, mount in meta["mounts"].items():
+        assert s.names[ch.roles[site_role[site]]] == mount["bone"]
