@@ -308,28 +308,44 @@ def _chmod_default(path) -> None:
 
 # ---------------------------------------------------------------- reader
 class _Scanner:
-    """Reads records of a log one by one from a binary stream, bounded memory."""
+    """Reads records of a log one by one from a binary stream, bounded memory.
+
+    `buf[off:]` holds the bytes read but not consumed; `pos` is the file
+    offset of `buf[off]` (the next record).
+    """
 
     def __init__(self, f: BinaryIO, where: str):
         self.f = f
         self.where = where
         self.buf = b""
-        self.pos = 0            # file offset of buf[0]
+        self.off = 0
+        self.pos = 0
         self.eof = False
         self.torn_bytes = 0
         self.torn_reason = ""
-        self.end = None
+
+    def _avail(self) -> int:
+        return len(self.buf) - self.off
 
     def _fill(self, n: int) -> bool:
-        while len(self.buf) < n and not self.eof:
-            b = self.f.read(max(1 << 20, n - len(self.buf)))
+        if len(self.buf) - self.off >= n:
+            return True
+        parts = [self.buf[self.off:]]
+        have = len(parts[0])
+        while have < n and not self.eof:
+            b = self.f.read(max(1 << 20, n - have))
             if not b:
                 self.eof = True
-            self.buf += b
-        return len(self.buf) >= n
+                break
+            parts.append(b)
+            have += len(b)
+        self.buf = b"".join(parts)
+        self.off = 0
+        return have >= n
 
     def _rest_is_zero(self, start: int) -> bool:
-        if any(self.buf[start:]):
+        """All bytes from `start` (relative to the next record) to EOF are zero."""
+        if any(self.buf[self.off + start:]):
             return False
         while not self.eof:
             b = self.f.read(1 << 20)
@@ -340,7 +356,7 @@ class _Scanner:
         return True
 
     def _torn(self, reason: str) -> None:
-        n = len(self.buf)
+        n = self._avail()
         while not self.eof:
             b = self.f.read(1 << 20)
             if not b:
@@ -349,16 +365,18 @@ class _Scanner:
         self.torn_bytes = n
         self.torn_reason = reason
         self.buf = b""
+        self.off = 0
 
     def header(self) -> dict:
-        if not self._fill(len(MAGIC)) or self.buf[:len(MAGIC)] != MAGIC:
+        m = len(MAGIC)
+        if not self._fill(m) or self.buf[:m] != MAGIC:
             if not self.buf:
                 raise DataError(f"{self.where}: not a mocap7 log (empty file)")
-            if self.buf[:len(MAGIC)] == MAGIC[:len(self.buf)]:
+            if self.buf[:m] == MAGIC[:len(self.buf)]:
                 raise DataError(f"{self.where}: truncated log (no complete header)")
             raise DataError(f"{self.where}: not a mocap7 log (bad magic bytes)")
-        self.buf = self.buf[len(MAGIC):]
-        self.pos = len(MAGIC)
+        self.off = m
+        self.pos = m
         rec = self.next(header=True)
         if rec is None or rec[0] != TAG_HEADER:
             if self.torn_bytes or rec is None:
@@ -373,10 +391,11 @@ class _Scanner:
     def next(self, header: bool = False):
         """(tag, payload) of the next complete record, or None at the end / torn tail."""
         if not self._fill(_PRE.size):
-            if self.buf:
+            if self._avail():
                 self._torn("record prefix cut short")
             return None
-        tag, n = _PRE.unpack_from(self.buf, 0)
+        o = self.off
+        tag, n = _PRE.unpack_from(self.buf, o)
         if tag not in _TAGS or n > MAX_RECORD:
             if self._rest_is_zero(0):
                 self._torn("zero fill")
@@ -388,17 +407,19 @@ class _Scanner:
         if not self._fill(total):
             self._torn("last record cut short")
             return None
-        (crc,) = _CRC.unpack_from(self.buf, _PRE.size + n)
-        if zlib.crc32(memoryview(self.buf)[:_PRE.size + n]) != crc:
+        o = self.off
+        buf = self.buf
+        (crc,) = _CRC.unpack_from(buf, o + _PRE.size + n)
+        if zlib.crc32(memoryview(buf)[o:o + _PRE.size + n]) != crc:
             if header:
                 raise DataError(f"{self.where}: garbled log header (checksum mismatch)")
             self._fill(total + _PRE.size)
-            if len(self.buf) == total or self._rest_is_zero(total):
+            if self._avail() == total or self._rest_is_zero(total):
                 self._torn("checksum mismatch on the last record")
                 return None
             raise DataError(f"{self.where}: garbled log (checksum mismatch in the record at byte {self.pos})")
-        payload = bytes(self.buf[_PRE.size:_PRE.size + n])
-        self.buf = self.buf[total:]
+        payload = buf[o + _PRE.size:o + _PRE.size + n]
+        self.off = o + total
         self.pos += total
         return tag, payload
 
@@ -520,6 +541,11 @@ class _Assembler:
                 rest.append((tm, k, s))
         self.markers_t = rest
         self.frames_out += tr.size
+        if not self.rate and tr.size > 2:
+            # no nominal rate in the header: the measured one (robust to gaps)
+            dt = np.median(np.diff(tr))
+            if dt > 0:
+                self.rate = float(round(1.0 / dt, 3))
         meta = dict(self.h)
         meta["log_stats"] = self.stats()
         return SensorStreams(tr, pos, qs, fb.valid.copy(), self.sites,
