@@ -43,7 +43,7 @@ from . import quat as Q
 from .errors import CharacterError, DataError
 from .gltf import (Packer, _Anim, _const_pos, _const_rot, accessor_array,
                    node_local_matrix, read_gltf, unit_quats_f32)
-from .skeleton import Skeleton
+from .skeleton import Skeleton, fk
 
 # extensions whose data references we understand (or that reference none)
 _SAFE_EXT = {"KHR_materials_emissive_strength", "KHR_materials_clearcoat", "KHR_materials_ior",
@@ -293,6 +293,9 @@ class GltfSource:
     PS: np.ndarray
     A: np.ndarray
     rest_t: np.ndarray = field(default=None)   # node-local rest translations (J, 3)
+    real_parent: np.ndarray = field(default=None)  # (J,) skeleton index of the node's parent joint, -1 none
+    P0: np.ndarray = field(default=None)       # (J, 3) zero-pose (bind) world positions
+    reparented: dict = field(default_factory=dict)  # joint name -> (real parent name, skeleton parent name)
 
 
 def _unique_names(tree, nodes) -> list[str]:
@@ -355,7 +358,7 @@ def _ibm(tree, buffers, sk) -> np.ndarray:
     return acc.reshape(-1, 4, 4).transpose(0, 2, 1)
 
 
-def skeleton_from_gltf(tree: dict, buffers: list[bytes], path: str = "glTF") -> tuple[Skeleton, GltfSource]:
+def skeleton_from_gltf(tree: dict, buffers: list[bytes], path: str = "glTF", maps=None) -> tuple[Skeleton, GltfSource]:
     """The baked skeleton of the file's skin joints and the data to undo the baking."""
     skins = tree.get("skins", [])
     if not skins:
@@ -400,13 +403,69 @@ def skeleton_from_gltf(tree: dict, buffers: list[bytes], path: str = "glTF") -> 
             PB[k], PP[k], PS[k] = _decompose(W0[par[n]], f"{path}: the parent of joint {nm}")
         else:
             PB[k], PP[k], PS[k] = Q.IDENTITY, 0.0, 1.0
-    A = np.where(sparents[:, None] >= 0, P[np.maximum(sparents, 0)], 0.0)
+    names = _unique_names(tree, nodes)
+    real = sparents.copy()
+    vpar = _limb_reparenting(names, sparents, P, maps)
+    # depth-first order of the (possibly re-parented) hierarchy
+    kids: dict[int, list[int]] = {}
+    for k, p_ in enumerate(vpar):
+        kids.setdefault(int(p_), []).append(k)
+    new, stack = [], list(reversed(kids.get(-1, [])))
+    while stack:
+        k = stack.pop()
+        new.append(k)
+        stack.extend(reversed(kids.get(k, [])))
+    inv = {old: i for i, old in enumerate(new)}
+    new = np.array(new, int)
+    vp = np.array([inv[vpar[k]] if vpar[k] >= 0 else -1 for k in new], int)
+    rp = np.array([inv[real[k]] if real[k] >= 0 else -1 for k in new], int)
+    B, P, PB, PP, PS = B[new], P[new], PB[new], PP[new], PS[new]
+    nodes = [nodes[k] for k in new]
+    names = [names[k] for k in new]
+    A = np.where(vp[:, None] >= 0, P[np.maximum(vp, 0)], 0.0)
     offsets = P - A
-    skel = Skeleton(_unique_names(tree, nodes), sparents, offsets, units_m=1.0)
+    skel = Skeleton(names, vp, offsets, units_m=1.0)
     rest_t = np.array([tree["nodes"][n].get("translation", [0, 0, 0]) if "matrix" not in tree["nodes"][n]
                        else node_local_matrix(tree["nodes"][n])[:3, 3] for n in nodes], float)
-    src = GltfSource(path, tree, [], "", np.array(nodes, int), B, PB, PP, PS, A, rest_t)
+    moved = {names[j]: (names[rp[j]] if rp[j] >= 0 else None, names[vp[j]])
+             for j in range(len(names)) if vp[j] != rp[j]}
+    src = GltfSource(path, tree, [], "", np.array(nodes, int), B, PB, PP, PS, A, rest_t, rp, P, moved)
     return skel, src
+
+
+#: (parent role, child role): the child must hang below the parent in the
+#: skeleton the solver sees, whatever the file's hierarchy (game rigs parent
+#: IK-driven feet or hands to the root).
+_LIMB_LINKS = [(f"{s}_{a}", f"{s}_{b}") for s in ("left", "right")
+               for a, b in (("upper_arm", "forearm"), ("forearm", "hand"),
+                            ("upper_leg", "lower_leg"), ("lower_leg", "foot"), ("foot", "toes"))]
+
+
+def _limb_reparenting(names, parents, P, maps) -> np.ndarray:
+    """Parents for the solver's skeleton: a limb's next joint that is not a
+    descendant of the previous one (RobotExpressive: FootL under the root
+    bone `Bone`) is re-parented under it. Roles by name (character_names)."""
+    from .character_names import find_roles
+    par = np.array(parents, int)
+    try:
+        roles = find_roles(Skeleton(list(names), par, np.zeros((len(names), 3)) + P - P[np.maximum(par, 0)]
+                                    * (par[:, None] >= 0), units_m=1.0), maps, required=False)
+    except (CharacterError, DataError):
+        return par
+
+    def is_desc(a, b):       # b below a?
+        while b >= 0:
+            if b == a:
+                return True
+            b = int(par[b])
+        return False
+
+    for pr, cr in _LIMB_LINKS:
+        a, b = roles.get(pr), roles.get(cr)
+        if a is None or b is None or is_desc(a, b) or is_desc(b, a):
+            continue
+        par[b] = a
+    return par
 
 
 def load_gltf_character(path: str, maps=None):
@@ -414,7 +473,7 @@ def load_gltf_character(path: str, maps=None):
     joints (see the module docstring). Raises CharacterError for a file with
     no skin or no humanoid joints, DataError for a broken file."""
     tree, buffers, base = read_gltf(path)
-    skel, src = skeleton_from_gltf(tree, buffers, path)
+    skel, src = skeleton_from_gltf(tree, buffers, path, maps)
     src.buffers, src.base_dir = buffers, base
     name = os.path.splitext(os.path.basename(path))[0]
     try:
@@ -432,11 +491,31 @@ def load_gltf_character(path: str, maps=None):
 
 # ---------------------------------------------------------------- writing onto it
 
-def node_local_motion(src: GltfSource, rotations: np.ndarray, translations: np.ndarray):
+def node_local_motion(src: GltfSource, rotations: np.ndarray, translations: np.ndarray, skel=None):
     """Baked-skeleton motion (F,J,4), (F,J,3) metres -> node-local rotations
-    (F,J,4) and translations (F,J,3) of the file's joint nodes."""
-    L = Q.mul(Q.mul(Q.conj(src.PB)[None], rotations), src.B[None])
-    t = Q.rotate(Q.conj(src.PB)[None], translations - (src.PP - src.A)[None]) / src.PS[None, :, None]
+    (F,J,4) and translations (F,J,3) of the file's joint nodes.
+
+    With k the joint that is the node's real parent (G', p its baked world
+    rotation and position from FK; identity / 0 when the parent is not a
+    joint):  local_rot = PB^-1 (G'_k^-1 G'_j) B
+             local_pos = PB^-1 (G'_k^-1 (p_j - p_k) - (PP - P0_k)) / PS
+    which for k = the skeleton parent is PB^-1 q B and PB^-1 (t - (PP - A)) / PS."""
+    rp = src.real_parent
+    if skel is None or np.array_equal(rp, skel.parents):
+        L = Q.mul(Q.mul(Q.conj(src.PB)[None], rotations), src.B[None])
+        t = Q.rotate(Q.conj(src.PB)[None], translations - (src.PP - src.A)[None]) / src.PS[None, :, None]
+        return L, t
+    g, p = fk(skel, rotations, translations)
+    F, J = rotations.shape[:2]
+    has = rp >= 0
+    k = np.maximum(rp, 0)
+    gk = np.where(has[None, :, None], g[:, k], Q.IDENTITY)
+    pk = np.where(has[None, :, None], p[:, k], 0.0)
+    p0k = np.where(has[:, None], src.P0[k], 0.0)
+    rel = Q.inv_mul(gk, g)
+    L = Q.mul(Q.mul(Q.conj(src.PB)[None], rel), src.B[None])
+    d = Q.inv_rotate(gk, p - pk) - (src.PP - p0k)[None]
+    t = Q.rotate(Q.conj(src.PB)[None], d) / src.PS[None, :, None]
     return L, t
 
 
@@ -586,12 +665,13 @@ def build_on_source(src: GltfSource, motion, character, name: str, replace_anima
     while nm in names:
         nm = f"{name}_{k}"
         k += 1
-    L, t = node_local_motion(src, motion.rotations, motion.translations * motion.skeleton.units_m)
+    L, t = node_local_motion(src, motion.rotations, motion.translations * motion.skeleton.units_m,
+                             character.skeleton)
     an = _Anim(pk, motion.frames, motion.frame_time, nm)
     skel = character.skeleton
     for j, node in enumerate(src.nodes):
         tj = t[:, j]
-        if skel.parents[j] < 0 or not np.all(np.abs(tj - src.rest_t[j]) < 1e-6 * max(1.0, 1.0 / src.PS[j])):
+        if src.real_parent[j] < 0 or skel.parents[j] < 0 or not np.all(np.abs(tj - src.rest_t[j]) < 1e-6 * max(1.0, 1.0 / src.PS[j])):
             an.add(int(node), "translation", tj, _const_pos(tj))
         q = unit_quats_f32(L[:, j])
         an.add(int(node), "rotation", q, _const_rot(q))

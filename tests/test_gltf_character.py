@@ -189,8 +189,10 @@ def test_robot_loads_with_its_game_rig(robot):
     s = ch.skeleton
     assert s.n == 43
     foot = ch.roles["left_foot"]
-    assert s.names[foot] == "FootL" and s.names[s.parents[foot]] == "Bone", \
-        "FootL is parented to the root bone, not the shank"
+    # in the file FootL hangs from the root bone (IK-control style); the solver's
+    # skeleton has it under the shank, the writer puts it back under Bone
+    assert s.names[foot] == "FootL" and s.parents[foot] == ch.roles["left_lower_leg"]
+    assert ch.gltf.reparented["FootL"] == ("Bone", "LowerLegL")
     # the bind pose (not the node rest pose, whose forearms hang down) is the zero pose
     g, P = ch.tpose_fk()
     la, lf, lh = (ch.roles[r] for r in ("left_upper_arm", "left_forearm", "left_hand"))
