@@ -225,7 +225,7 @@ def character_from_skeleton(skel: Skeleton, name: str = "", source: str = "", ma
         if tpose.shape != (skel.n, 4):
             raise CharacterError(f"{source or name}: T-pose must be ({skel.n}, 4) rotations, got {tpose.shape}")
         tpose = Q.normalize(tpose)
-        info = {"source": "given"}
+        info = {"source": "as given (the file's rest rotations)"}
         from .character_tpose import find_profile
         prof = find_profile(skel, roles)
         if prof:
@@ -389,3 +389,71 @@ def load_character(spec: str | None, maps: dict[str, str] | None = None, map_fil
 
 def ch_roles_names(ch: Character) -> dict[str, str]:
     return {r: ch.skeleton.names[j] for r, j in ch.roles.items()}
+
+
+# ---------------------------------------------------------------- reports
+
+def describe(ch: Character) -> dict:
+    """A JSON-able description: joints with roles, units, measures, the T-pose."""
+    s = ch.skeleton
+    g, p = ch.tpose_fk()
+    role_of = ch.role_of()
+    joints = []
+    for j in range(s.n):
+        order = s.rotation_order(j)
+        eul = np.degrees(Q.to_euler(ch.tpose[j], order))
+        joints.append({
+            "index": j, "name": s.names[j], "parent": None if s.parents[j] < 0 else s.names[s.parents[j]],
+            "role": role_of.get(j), "offset": [round(float(x), 4) for x in s.offsets[j]],
+            "channels": list(s.channels[j]),
+            "tpose_rotation": [round(float(x), 6) for x in ch.tpose[j]],
+            "tpose_euler_deg": {order: [round(float(x), 3) for x in eul]},
+            "tpose_position": [round(float(x), 4) for x in p[j]],
+        })
+    units = {v: k for k, v in _UNITS.items()}.get(s.units_m)
+    info = {k: v for k, v in ch.info.items() if k != "profile"}
+    prof = ch.info.get("profile") or {}
+    if prof.get("name"):
+        info["profile"] = prof["name"]
+    return {
+        "name": ch.name, "source": ch.source, "units": units, "units_m": s.units_m, "joints_count": s.n,
+        "signature": skeleton_signature(s),
+        "roles": {r: s.names[j] for r, j in ch.roles.items()},
+        "missing_optional_roles": [r for r in OPTIONAL if r not in ch.roles],
+        "measures_m": ch.measures(), "floor_y": round(ch.floor_y, 4),
+        "tpose": info, "joints": joints,
+    }
+
+
+def format_text(ch: Character) -> str:
+    """The `mocap7 character` report."""
+    d = describe(ch)
+    m = d["measures_m"]
+    units = d["units"] or f"{d['units_m']} m"
+    out = [f"character {d['name'] or '?'}  ({d['source']})",
+           f"  {d['joints_count']} joints, units {units} ({d['units_m']:g} m per unit), signature {d['signature']}",
+           f"  height {m['height_m']:.3f} m   arm span (wrist to wrist) {m['arm_span_m']:.3f} m   "
+           f"leg length (hip joint height) {m['leg_length_m']:.3f} m",
+           f"  upper arm {m['upper_arm_m']:.3f}  forearm {m['forearm_m']:.3f}  thigh {m['thigh_m']:.3f}  "
+           f"shank {m['shank_m']:.3f}  shoulders {m['shoulder_width_m']:.3f}  hips {m['hip_width_m']:.3f}  "
+           f"torso {m['torso_m']:.3f} m",
+           f"  floor at y = {d['floor_y']:g} (T-pose, root at its rest offset)"]
+    t = d["tpose"]
+    out.append(f"  T-pose: {t.get('source', '?')}")
+    facts = [f"{k.replace('_', ' ')}: {v}" for k, v in t.items() if k not in ("source", "profile", "rest_upright")]
+    for k in range(0, len(facts), 2):
+        out.append("    " + ";  ".join(facts[k:k + 2]))
+    if d["missing_optional_roles"]:
+        out.append(f"  optional roles not found: {', '.join(d['missing_optional_roles'])}")
+    out.append("")
+    w = max(4, max(len(j["name"]) for j in d["joints"]))
+    out.append(f"  {'#':>3}  {'joint':<{w}}  {'role':<16} {'T-pose position':>26}   T-pose local rotation (deg)")
+    for j in d["joints"]:
+        depth = len(ch.skeleton.chain(j["index"])) - 1
+        name = (" " * min(depth, 12) + j["name"])
+        (order, e), = j["tpose_euler_deg"].items()
+        pos = " ".join(f"{x:8.2f}" for x in j["tpose_position"])
+        rot = "identity" if np.allclose(j["tpose_rotation"], [1, 0, 0, 0], atol=1e-7) else \
+            f"{order} " + " ".join(f"{x:7.2f}" for x in e)
+        out.append(f"  {j['index']:>3}  {name:<{w + 12}}  {j['role'] or '':<16} {pos}   {rot}")
+    return "\n".join(out) + "\n"
