@@ -71,6 +71,7 @@ _LIMB_ROLES = ("left_forearm", "right_forearm", "left_hand", "right_hand",
 DEFAULT_FROM_S = 3.0      # calibration hold (2 s) + blend (1 s)
 DEFAULT_CALIB_S = 2.0
 LAG_SEARCH = 3            # frames, each way
+LAG_WINDOW_FRAMES = 18000  # the lag is searched on (at most) the first 18000 compared frames
 PLANT_SPEED_M_S = 0.05    # a true ankle slower than this ...
 PLANT_HEIGHT_M = 0.05     # ... and within this of its low height is planted
 PLANT_LOW_PERCENTILE = 5.0
@@ -213,11 +214,12 @@ def foot_skate(p_ankle: np.ndarray, plant: np.ndarray, fps: float) -> float | No
 
 
 def _lag_search(ps, pt, a, n_s, n_t, max_lag=LAG_SEARCH):
-    """MPJPE (cm) for solved frame t + d against truth frame t, d in -max_lag..max_lag."""
+    """MPJPE (cm) for solved frame t + d against truth frame t, d in -max_lag..max_lag
+    (each offset aligned on its own), over at most LAG_WINDOW_FRAMES frames from a."""
     out = {}
     for d in range(-max_lag, max_lag + 1):
         lo = max(a, -d)
-        hi = min(n_t, n_s - d)
+        hi = min(n_t, n_s - d, a + LAG_WINDOW_FRAMES)
         if hi - lo < 1:
             continue
         s = ps[lo + d:hi + d].reshape(-1, 3)
@@ -264,6 +266,10 @@ def evaluate(solved: Motion, truth: Motion, from_s: float | None = None, skip_s:
     gt_all, pt_all = fk_motion(truth)
     ps_full = ps_all[:, js] * solved.skeleton.units_m     # (Fs, R, 3) metres
     pt_full = pt_all[:, jt] * truth.skeleton.units_m
+    for lab, arr in ((labels[0], ps_full), (labels[1], pt_full)):
+        bad = ~np.isfinite(arr).all(axis=(1, 2))
+        if bad.any():
+            raise DataError(f"{lab}: frame {int(np.argmax(bad))} has values that are not finite numbers")
     if strict:
         _check_proportions(roles, ps_full[:n], pt_full[:n], labels)
 

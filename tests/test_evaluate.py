@@ -262,6 +262,13 @@ def test_clip_without_limbs_is_refused(clip):
         evaluate(m, clip)
 
 
+def test_non_finite_frames_are_refused(clip):
+    m = copy_motion(clip)
+    m.rotations[40, 3] = np.nan
+    with pytest.raises(DataError, match="solved: frame 40 has values that are not finite"):
+        evaluate(m, clip)
+
+
 def test_nothing_to_compare(clip):
     with pytest.raises(DataError, match="nothing to compare after 9 s"):
         evaluate(clip, clip, from_s=9.0)
@@ -324,3 +331,13 @@ def test_cli_bad_input_one_line(tmp_path, clip):
     assert res.exit_code == 4 and "no such BVH file" in res.stderr
     res = runner.invoke(cli, ["evaluate", str(good), str(good), "--max", "speed=3"])
     assert res.exit_code == 2 and "unknown metric 'speed'" in res.stderr
+    # another skeleton (a bigger actor) given as the solve
+    big = copy_motion(clip)
+    big.skeleton.offsets = big.skeleton.offsets * 1.25
+    big.translations = big.translations * 1.25
+    other = tmp_path / "other.bvh"
+    bvh.write(str(other), big)
+    res = runner.invoke(cli, ["evaluate", str(other), str(good)])
+    assert res.exit_code == 4
+    assert res.stderr.startswith(f"mocap7: error: {other} and {good} have different skeletons (")
+    assert len(res.stderr.strip().splitlines()) == 1
