@@ -212,6 +212,22 @@ def test_info_bad_logs(tmp_path):
     assert_one_line_error(run("info", str(tmp_path / "missing.m7")), 4, "no such log")
 
 
+def test_info_reads_stdin(tmp_path):
+    out, raw = _log(tmp_path)
+    r = CliRunner().invoke(cli, ["info", "-", "--json"], input=raw)
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["frames"] == 60
+
+
+def test_import_to_stdout(tmp_path):
+    raw, _, _ = _raw(tmp_path)
+    r = run("import", str(raw), "-o", "-")
+    assert r.exit_code == 0
+    f = tmp_path / "s.m7"
+    f.write_bytes(r.stdout_bytes)
+    assert m7log.read_streams(str(f)).frames == 60
+
+
 def test_info_torn_tail_is_a_warning_not_an_error(tmp_path):
     out, raw = _log(tmp_path)
     p = tmp_path / "torn.m7"

@@ -111,6 +111,7 @@ def test_record_from_the_reference_emulator(shared, tmp_path):
         assert cmd in text, cmd
 
 
+@pytest.mark.slow
 def test_kill_9_mid_take_keeps_every_complete_chunk(emu, tmp_path):
     e = emu(rate_hz=100)
     out = tmp_path / "k.m7"
@@ -146,6 +147,7 @@ def test_sigterm_closes_cleanly_with_a_summary(emu, tmp_path):
     assert "stream" in e.commands and e.commands[-1] == "point"   # the stream was stopped
 
 
+@pytest.mark.slow
 def test_disconnect_and_come_back_on_the_same_path(emu, tmp_path):
     link = str(tmp_path / "flock")
     e = emu(rate_hz=50, link=link, disconnect_after=1.0, reconnect_after=1.5)
@@ -165,6 +167,7 @@ def test_disconnect_and_come_back_on_the_same_path(emu, tmp_path):
     assert s.t[gap_frame] - s.t[gap_frame - 1] > 1.0      # the gap is in the timestamps too
 
 
+@pytest.mark.slow
 def test_stall_is_marked_as_a_gap_and_recording_continues(emu, tmp_path):
     e = emu(rate_hz=50, stall=(0.8, 3.3))
     out = tmp_path / "st.m7"
@@ -177,6 +180,7 @@ def test_stall_is_marked_as_a_gap_and_recording_continues(emu, tmp_path):
     assert_is_prefix_run(raw, e.source)
 
 
+@pytest.mark.slow
 def test_bit_errors_in_a_recording_match_the_injection(emu, tmp_path):
     e = emu(rate_hz=100, bit_errors=0.01, drop_bytes=0.01, seed=5)
     out = tmp_path / "b.m7"
