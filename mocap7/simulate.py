@@ -137,7 +137,9 @@ class SimResult:
 
     @property
     def hemisphere_flips(self) -> int:
-        return int(np.sum(self.flipped & self.valid))
+        """Samples (bird x frame) with the sensor behind the transmitter (x < 0),
+        dropped records included (as the shared captures count them)."""
+        return int(np.sum(self.flipped))
 
     def sidecar(self) -> dict:
         """Settings and injected faults, shaped like the shared captures' NAME.json."""
@@ -527,8 +529,8 @@ def simulate(motion: Motion, noise: str = "realistic", seed: int = 0, rate_hz: f
     if cropped:
         end = int(out[0])
         if end <= H:
-            raise DataError(f"{source}: the actor is out of the transmitter's range during the "
-                            f"calibration hold")
+            raise DataError(f"{source}: the actor is out of the transmitter's range "
+                            f"{'during the calibration hold' if H else 'from the start'}")
         truth = Motion(skel, truth.rotations[:end], truth.translations[:end], truth.frame_time)
         grot, gpos, sp, sq, p_tx = grot[:end], gpos[:end], sp[:end], sq[:end], p_tx[:end]
     F = truth.frames

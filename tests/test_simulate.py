@@ -165,6 +165,23 @@ def test_clean_through_the_log_reader(tmp_path, clean):
     assert np.degrees(Q.angle_between(qw, clean.sensor_quat)).max() < 0.05
 
 
+def test_sidecar_transmitter_pose_uses_the_shared_convention(clean):
+    # like ../shared/data/captures/NAME.json: p_tx = M.T (p_world - T), M = axes_in_world
+    sc = clean.sidecar()
+    M = np.array(sc["transmitter"]["axes_in_world"])
+    T = np.array(sc["transmitter"]["position_cm"])
+    pos_in, q_dev, *_ = fob.decode_bytes(clean.data, 7, sc["full_scale_in"])
+    p_tx = (clean.sensor_pos * 100 - T) @ M
+    flip = p_tx[..., 0] < 0
+    assert int(flip.sum()) == sc["hemisphere_flips"]
+    p = np.where(flip[..., None], -pos_in, pos_in) * 2.54
+    assert np.abs(p - p_tx).max() < 0.5 * POS_STEP_IN * 2.54 + 0.01   # json rounding
+    q_tx = Q.mul(Q.conj(Q.from_matrix(M)), clean.sensor_quat)
+    assert np.degrees(Q.angle_between(Q.normalize(Q.conj(q_dev)), q_tx)).max() < 0.05
+    m = sc["mounts"]["left_hand"]
+    np.testing.assert_allclose(m["offset_local_cm"], clean.mounts["left_hand"]["offset"], atol=1e-3)
+
+
 def test_clean_has_no_faults_but_keeps_tilt_and_flips(clip):
     found_tilt = False
     for seed in range(4):
