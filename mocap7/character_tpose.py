@@ -65,6 +65,8 @@ Z = np.array([0.0, 0.0, 1.0])
 SNAP_DEG = 6.0
 #: A rest-pose bend larger than this at the elbow/knee gives the hinge axis.
 REST_BEND_DEG = 8.0
+#: At most this many frames of a character file's own motion are read for its hinges and feet.
+MAX_LEARN_FRAMES = 30000
 #: Fallback foot tilt (ankle -> toes below horizontal) when nothing says how the foot lies flat.
 FALLBACK_FOOT_TILT_DEG = 20.0
 
@@ -319,7 +321,8 @@ def tpose_rotations(skel: Skeleton, roles: dict[str, int], motion=None, hints: d
         if prof is not None:
             info["source"] = f"rig profile {prof.get('name', prof.get('signature'))}"
         elif motion is not None and getattr(motion, "frames", 0) >= 30:
-            prof = learn_profile(skel, roles, motion.rotations, motion.translations, reference=ref)
+            n = min(motion.frames, MAX_LEARN_FRAMES)
+            prof = learn_profile(skel, roles, motion.rotations[:n], motion.translations[:n], reference=ref)
             info["source"] = f"the character's own motion ({motion.frames} frames)"
         else:
             prof = {}
