@@ -302,6 +302,24 @@ def test_resampling_to_another_rate(clip):
     assert pos_in.shape[0] == r.truth.frames
 
 
+def test_a_clip_in_metres_gives_the_same_take(clip, clean):
+    sk = clip.skeleton.copy()
+    sk.offsets = sk.offsets * 0.01
+    sk.units_m = 1.0
+    m = Motion(sk, clip.rotations, clip.translations * 0.01, clip.frame_time)
+    r = S.simulate(m, noise="clean", seed=7)
+    np.testing.assert_allclose(r.sensor_pos, clean.sensor_pos, atol=1e-9)
+    np.testing.assert_allclose(r.transmitter_pos, clean.transmitter_pos, atol=1e-9)
+    assert r.data == clean.data
+    assert r.sidecar()["mounts"] == clean.sidecar()["mounts"]
+
+
+def test_progress_is_reported_per_stage(clip):
+    seen = []
+    S.simulate(clip, noise="clean", progress=lambda stage, done, total: seen.append((stage, done, total)))
+    assert [d for _, d, _ in seen] == [1, 2, 3, 4, 5, 6] and all(t == 6 for _, _, t in seen)
+
+
 # ---------------------------------------------------------------- bad input
 
 def test_unknown_noise_level(clip):
