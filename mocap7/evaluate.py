@@ -116,7 +116,7 @@ def yaw_matrix(theta: float) -> np.ndarray:
 def _find_roles(skel, label: str) -> dict:
     from .character import find_roles
     try:
-        roles = find_roles(skel)
+        roles = find_roles(skel, required=False)   # roles absent here are skipped
     except CharacterError as e:
         raise CharacterError(f"{label}: no recognizable limbs ({e})") from None
     missing = [r for r in _LIMB_ROLES if r not in roles]

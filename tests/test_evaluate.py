@@ -248,6 +248,20 @@ def test_different_skeletons_are_refused(clip):
         evaluate(m, clip, labels=("a.bvh", "b.bvh"), from_s=1.0)
 
 
+def test_roles_absent_in_one_skeleton_are_skipped(clip):
+    # a solve without toes: toes are not compared, the rest is
+    sk = clip.skeleton
+    keep = [j for j, n in enumerate(sk.names) if not n.startswith("Toes")]
+    names = [sk.names[j] for j in keep]
+    parents = [-1 if sk.parents[j] < 0 else keep.index(sk.parents[j]) for j in keep]
+    skel = Skeleton(names, np.array(parents), sk.offsets[keep], [sk.channels[j] for j in keep], {}, 0.01)
+    m = Motion(skel, clip.rotations[:, keep], clip.translations[:, keep], clip.frame_time)
+    r = evaluate(m, clip, from_s=1.0)
+    assert "left_toes" not in r["joints"] and len(r["joints"]) == 17
+    assert r["mpjpe_cm"] == pytest.approx(0.0, abs=1e-9)
+    assert "left_foot" not in r["mpsae_per_segment_deg"]
+
+
 def test_different_frame_rates_are_refused(clip):
     m = copy_motion(clip)
     m.frame_time = 1.0 / 60
