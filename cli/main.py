@@ -15,7 +15,10 @@ from .common import STATE
 @click.version_option(__version__, "--version", prog_name="mocap7")
 @click.option("-q", "--quiet", is_flag=True, help="No messages or progress on stderr.")
 @click.option("-v", "--verbose", is_flag=True, help="More detail on stderr.")
-def cli(quiet: bool, verbose: bool) -> None:
+@click.option("--config", "config_file", default=None, metavar="FILE",
+              help="Defaults from this mocap7.toml (default: ./mocap7.toml if present; 'none' = no file).")
+@click.pass_context
+def cli(ctx: click.Context, quiet: bool, verbose: bool, config_file: str | None) -> None:
     """Seven 6-DoF magnetic trackers to full-body character animation.
 
     \b
@@ -25,6 +28,14 @@ def cli(quiet: bool, verbose: bool) -> None:
     """
     STATE.quiet = quiet
     STATE.verbose = verbose
+    from mocap7 import config
+    from mocap7.errors import Mocap7Error
+    from .common import fail
+    try:
+        STATE.config = config.load(config.find(config_file))
+    except Mocap7Error as e:
+        fail(str(e), e.exit_code)
+    ctx.default_map = {**config.command_defaults(STATE.config), **(ctx.default_map or {})}
 
 
 def _register() -> None:
