@@ -60,8 +60,7 @@ Z = np.array([0.0, 0.0, 1.0])
 
 #: Snap a learned hinge axis to the nearest local axis when its part across
 #: the bone is within this angle of it: rigs put their hinges on a local
-#: axis; the principal axis of real motion leans a few degrees (carrying
-#: angle, twist coupling: 4 degrees at the Bandai elbows).
+#: axis, and a plane fit on noisy motion leans a little.
 SNAP_DEG = 6.0
 #: A rest-pose bend larger than this at the elbow/knee gives the hinge axis.
 REST_BEND_DEG = 8.0
@@ -187,16 +186,27 @@ def _chain_targets(skel: Skeleton, roles: dict[str, int]) -> dict[str, int]:
 
 # ---------------------------------------------------------------- learning from motion
 
-def _principal_axis(rel: np.ndarray) -> tuple[np.ndarray, float]:
-    """Dominant rotation axis of (F, 4) relative rotations, oriented so the
-    rotation about it is mostly positive; and its RMS angle (degrees)."""
-    rv = Q.to_rotvec(rel)
-    C = rv.T @ rv / max(len(rv), 1)
+def hinge_axis(rel: np.ndarray, rel0: np.ndarray, lower: np.ndarray) -> tuple[np.ndarray, float]:
+    """The hinge of a joint from motion: the normal of the plane the lower
+    bone swings in, seen from the upper bone.
+
+    rel (F, 4): the lower bone's rotation relative to the upper one per
+    frame; rel0 (4,): the same at rest (the straight reference); lower (3,):
+    the lower bone's vector in its own frame. A twist of the lower bone
+    about itself (pronation) does not move it, so it does not bias the axis
+    (the principal axis of the rotations would). Oriented so that flexion,
+    turning the rest direction toward each frame's, is positive. Returns
+    (axis in the upper bone's frame, RMS bend in degrees)."""
+    lo = _unit(lower)
+    d = Q.rotate(rel, np.broadcast_to(lo, rel.shape[:-1] + (3,)))
+    d0 = Q.rotate(rel0, lo)
+    C = d.T @ d / max(len(d), 1)
     w, v = np.linalg.eigh(C)
-    h = v[:, -1]
-    if np.mean(rv @ h) < 0:
+    h = v[:, 0]
+    if np.sum(np.cross(d0, d) @ h) < 0:
         h = -h
-    return h, float(np.degrees(np.sqrt(max(w[-1], 0.0))))
+    bend = np.arccos(np.clip(d @ d0, -1.0, 1.0))
+    return h, float(np.degrees(np.sqrt(np.mean(bend ** 2))))
 
 
 def mean_rotation(q: np.ndarray) -> np.ndarray:
@@ -227,19 +237,19 @@ def learn_profile(skel: Skeleton, roles: dict[str, int], rotations: np.ndarray,
                   "bone_dirs": _bone_dirs(skel, roles)}
     for side in ("left", "right"):
         s = side + "_"
-        for name, a, b in (("elbow_axis", s + "upper_arm", s + "forearm"),
-                           ("knee_axis", s + "upper_leg", s + "lower_leg")):
-            if a not in roles or b not in roles:
+        for name, a, b, c in (("elbow_axis", s + "upper_arm", s + "forearm", s + "hand"),
+                              ("knee_axis", s + "upper_leg", s + "lower_leg", s + "foot")):
+            if a not in roles or b not in roles or c not in roles:
                 continue
-            ja, jb = roles[a], roles[b]
-            rel = Q.inv_mul(g[:, ja], g[:, jb])
-            rel0 = Q.inv_mul(g0[ja], g0[jb])
-            dev = Q.mul_inv(rel, rel0)          # deviation from the rest relation, in a's frame
-            h, rms = _principal_axis(dev)
+            ja, jb, jc = roles[a], roles[b], roles[c]
+            lower = Q.inv_rotate(g0[jb], p0[jc] - p0[jb])      # the lower bone, in its own frame
+            if np.linalg.norm(lower) < 1e-9:
+                continue
+            h, rms = hinge_axis(Q.inv_mul(g[:, ja], g[:, jb]), Q.inv_mul(g0[ja], g0[jb]), lower)
             if rms < 10.0:
                 continue
-            bone = Q.inv_rotate(g0[ja], p0[jb] - p0[ja])
-            prof.setdefault(name, {})[side] = [round(float(x), 5) for x in snap_axis(h, bone)]
+            upper = Q.inv_rotate(g0[ja], p0[jb] - p0[ja])
+            prof.setdefault(name, {})[side] = [round(float(x), 5) for x in snap_axis(h, upper)]
             prof.setdefault(name + "_raw", {})[side] = [round(float(x), 5) for x in h]
     # flat foot from planted frames
     units_m = skel.units_m or 0.01

@@ -603,3 +603,37 @@ def test_signature_ignores_offsets_but_not_names():
     assert skeleton_signature(a) == skeleton_signature(b)
     b.names[3] = "Other"
     assert skeleton_signature(a) != skeleton_signature(b)
+
+
+def test_hinge_axis_ignores_forearm_pronation():
+    """The elbow's hinge from motion must not lean with the forearm's twist
+    about itself (pronation): a plane fit of the forearm's direction finds
+    the hinge exactly where the principal axis of the rotations would lean."""
+    from mocap7.character_tpose import hinge_axis
+    r = np.random.default_rng(5)
+    h = Q.normalize(np.array([0.0, -1.0, 0.2]))
+    h = h / np.linalg.norm(h)
+    bone = np.array([1.0, 0.0, 0.0])
+    h = h - (h @ bone) * bone
+    h /= np.linalg.norm(h)
+    F = 500
+    flex = np.radians(r.uniform(0, 120, F))
+    pron = np.radians(r.uniform(-60, 80, F))
+    rel = Q.mul(Q.from_axis_angle(h, flex), Q.from_axis_angle(bone, pron))
+    got, rms = hinge_axis(rel, Q.IDENTITY, bone)
+    assert np.degrees(np.arccos(np.clip(got @ h, -1, 1))) < 1e-6
+    assert rms > 30
+    # the naive principal axis of the rotation vectors leans toward the twist
+    rv = Q.to_rotvec(rel)
+    w, v = np.linalg.eigh(rv.T @ rv)
+    assert np.degrees(np.arccos(abs(v[:, -1] @ h))) > 5
+
+
+def test_snap_axis_only_looks_across_the_bone():
+    from mocap7.character_tpose import snap_axis
+    bone = np.array([1.0, 0, 0])
+    # a large component along the bone does not stop the snap
+    assert np.allclose(snap_axis(np.array([0.5, -0.86, 0.03]), bone), [0, -1, 0])
+    # 10 degrees across the bone is kept as is
+    a = np.array([0.0, -np.cos(np.radians(10)), np.sin(np.radians(10))])
+    assert np.allclose(snap_axis(a, bone), a)
