@@ -355,6 +355,25 @@ class _Scanner:
                 return False
         return True
 
+    def _valid_record_after(self, start: int, limit: int = 4 << 20) -> bool:
+        """Is there a complete, checksum-valid record starting somewhere after `start`?
+
+        Only used on the error path, to tell a garbled middle from a torn tail.
+        """
+        self._fill(limit)
+        buf = memoryview(self.buf)[self.off:]
+        end = len(buf)
+        for p in range(start, end - _PRE.size - _CRC.size + 1):
+            if bytes(buf[p:p + 1]) not in _TAGS:
+                continue
+            tag, n = _PRE.unpack_from(buf, p)
+            q = p + _PRE.size + n
+            if n > MAX_RECORD or q + _CRC.size > end:
+                continue
+            if zlib.crc32(buf[p:q]) == _CRC.unpack_from(buf, q)[0]:
+                return True
+        return False
+
     def _torn(self, reason: str) -> None:
         n = self._avail()
         while not self.eof:
@@ -405,6 +424,8 @@ class _Scanner:
             raise DataError(f"{self.where}: garbled log (bad record at byte {self.pos})")
         total = _PRE.size + n + _CRC.size
         if not self._fill(total):
+            if self._valid_record_after(1):
+                raise DataError(f"{self.where}: garbled log (bad record length at byte {self.pos})")
             self._torn("last record cut short")
             return None
         o = self.off

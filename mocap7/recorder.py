@@ -87,8 +87,11 @@ class Recorder:
 
     def _status_line(self, t0: float) -> str:
         c = self.dec.counters
-        el = time.monotonic() - t0
-        fps = c["frames"] / el if el > 0 else 0.0
+        now = time.monotonic()
+        el = now - t0
+        last_t, last_n = getattr(self, "_last_rate_point", (t0, 0))
+        fps = (c["frames"] - last_n) / (now - last_t) if now > last_t else 0.0
+        self._last_rate_point = (now, c["frames"])
         miss = ",".join(str(m) for m in c["missing_records"])
         return (f"rec {el:7.1f} s  {c['frames']} frames  {fps:6.1f} fr/s  dropouts [{miss}]  "
                 f"resyncs {c['resyncs']}  gaps {self.gaps}  calib {self.calibrations}")
@@ -293,6 +296,7 @@ class Recorder:
     def summary(self, reason: str, elapsed: float, total_bytes: int) -> dict:
         c = dict(self.dec.counters)
         return {"stopped": reason, "elapsed_s": round(elapsed, 3), "bytes": total_bytes,
+                "measured_rate_hz": round(c["frames"] / elapsed, 3) if elapsed > 0 else None,
                 "frames": c["frames"], "complete_frames": c["complete_frames"],
                 "missing_records": sum(c["missing_records"]), "missing_per_bird": c["missing_records"],
                 "resyncs": c["resyncs"], "bytes_discarded": c["bytes_discarded"],

@@ -146,6 +146,43 @@ def test_garbled_middle_chunk_is_an_error(tmp_path):
         m7log.read_streams(str(f))
 
 
+def test_garbled_length_in_the_middle_is_an_error_not_a_torn_tail(tmp_path):
+    p, raw = _good_log(tmp_path)
+    starts = _record_starts(p)
+    b = bytearray(raw)
+    b[starts[5] + 3] = 0x7F               # a data chunk now claims ~2 GB ... > EOF
+    f = tmp_path / "len.m7"
+    f.write_bytes(bytes(b))
+    with pytest.raises(DataError, match="garbled log"):
+        m7log.read_streams(str(f))
+
+
+def test_header_only_log_has_zero_frames(tmp_path):
+    p = str(tmp_path / "e.m7")
+    m7log.LogWriter(p, {}).close()
+    s = m7log.read_streams(p)
+    assert s.frames == 0 and s.pos.shape == (0, 7, 3)
+    from mocap7 import info
+    d = info.take_stats(s)
+    assert d["frames"] == 0 and d["missing_records"] == 0
+
+
+def test_data_reaches_the_disk_at_least_every_half_second(tmp_path, monkeypatch):
+    clock = [100.0]
+    monkeypatch.setattr(m7log.time, "monotonic", lambda: clock[0])
+    synced = []
+    real = os.fsync
+    monkeypatch.setattr(m7log.os, "fsync", lambda fd: (synced.append(clock[0]), real(fd)))
+    w = m7log.LogWriter(str(tmp_path / "s.m7"), {})
+    chunk = _capture(F=1)[2]
+    for _ in range(50):                   # 5 s of reads every 0.1 s
+        clock[0] += 0.1
+        w.write_chunk(clock[0], chunk)
+    w.close()
+    gaps = np.diff([100.0] + synced)
+    assert gaps.max() <= 0.5 + 1e-9 and len(synced) >= 10
+
+
 @pytest.mark.parametrize("content,msg", [
     (b"", "empty file"),
     (b"BVH HIERARCHY\nROOT Hips\n", "not a mocap7 log"),

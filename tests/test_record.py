@@ -231,14 +231,27 @@ def test_not_a_serial_port(tmp_path):
 
 
 def test_permission_denied(emu, tmp_path):
-    if os.geteuid() == 0:
-        pytest.skip("root opens any device: permission denied cannot happen")
     e = emu()
-    os.chmod(e.path, 0)
-    out = tmp_path / "o.m7"
-    rc, _, err = record("--port", e.path, "-o", str(out))
+    os.chmod(e.path, 0o600)
+    if os.geteuid() != 0:
+        os.chmod(e.path, 0)
+        rc, _, err = record("--port", e.path, "-o", "-")
+    else:
+        # root opens any device: record as 'nobody' instead (skip if it cannot run the venv)
+        def drop():
+            os.setgid(65534)
+            os.setuid(65534)
+        try:
+            probe = subprocess.run(CLI + ["--version"], capture_output=True, preexec_fn=drop)
+        except OSError:                    # the interpreter itself is not readable by nobody
+            probe = None
+        if probe is None or probe.returncode != 0:
+            pytest.skip("cannot run mocap7 as an unprivileged user here")
+        p = subprocess.run(CLI + ["record", "--port", e.path, "-o", "-"], capture_output=True,
+                           preexec_fn=drop, stdin=subprocess.DEVNULL, timeout=60)
+        rc, out, err = p.returncode, p.stdout, p.stderr.decode()
+        assert out == b""                  # no half log on stdout either
     one_line_error(rc, err, 3, "permission denied")
-    assert not out.exists()
 
 
 def test_port_busy(emu, tmp_path):
@@ -291,3 +304,22 @@ def test_usage_errors(tmp_path):
     p = subprocess.run(CLI + ["record", "--port", "/dev/null", "-o", "x.m7", "--full-scale", "50"],
                        capture_output=True, text=True)
     assert p.returncode == 2 and "Traceback" not in p.stderr
+
+
+def test_open_error_messages():
+    import errno as E
+
+    from mocap7.device import describe_open_error
+    port = "/dev/null"      # exists: the message comes from the error itself
+    cases = [
+        (serial.SerialException(E.EACCES, "could not open port /dev/x: [Errno 13] Permission denied"),
+         "permission denied"),
+        (serial.SerialException("Could not exclusively lock port /dev/x: [Errno 11] busy"), "port busy"),
+        (serial.SerialException("Could not configure port: (25, 'Inappropriate ioctl for device')"),
+         "not a serial port"),
+        (serial.SerialException(E.EBUSY, "could not open port: [Errno 16] Device or resource busy"), "port busy"),
+    ]
+    for exc, text in cases:
+        msg = str(describe_open_error(port, exc))
+        assert msg.startswith(port) and text in msg and "\n" not in msg
+    assert "no such port" in str(describe_open_error("/dev/ttyUSB97", OSError(E.ENOENT, "x")))
