@@ -484,7 +484,12 @@ def load_gltf_character(path: str, maps=None):
         ch = SimpleNamespace(skeleton=skel, roles=find_roles(skel, maps), tpose=Q.identity((skel.n,)),
                              name=name, source=path)
     else:
-        ch = character_from_skeleton(skel, name, path, maps=maps)
+        try:
+            ch = character_from_skeleton(skel, name, path, maps=maps)
+        except CharacterError as e:
+            if path in str(e):
+                raise
+            raise CharacterError(f"{path}: {e}") from None
     ch.gltf = src
     return ch
 

@@ -102,6 +102,7 @@ class Scene:
         self.title = title
         self.contact = contact          # (F, len(feet)) bool, or None
         self.hidden = set(hidden)       # joints not drawn (a root left behind at the origin)
+        self.step = 1                   # frames between two pictures (GIF timing)
 
 
 def _feet_by_name(names) -> list[int]:
@@ -197,8 +198,11 @@ def gltf_scene(path: str, frames_spec, panels, animation=None) -> Scene:
     con = foot_contacts(jp[:, feet], dt, 0.0) if feet else None
     rate = 1.0 / np.median(np.diff(times)) if len(times) > 1 else 30.0
     hips = _hips_index(names)
-    return Scene(jp[:F], parents, feet, 0.0, verts, tris, root=hips, rate=rate, contact=con,
-                 hidden=_hidden_roots(jp[:F], parents, hips))
+    controls = [i for i, nm in enumerate(names) if any(w in nm.lower() for w in ("pole", "target", "_ik", "ik_"))]
+    sc = Scene(jp[:F], parents, feet, 0.0, verts, tris, root=hips, rate=rate, contact=con,
+               hidden=_hidden_roots(jp[:F], parents, hips) + controls)
+    sc.step = int(np.median(np.diff(idx))) if F > 1 else 1
+    return sc
 
 
 def log_scene(path: str, frames_spec, panels) -> Scene:
@@ -230,7 +234,9 @@ def log_scene(path: str, frames_spec, panels) -> Scene:
     for i, s_ in enumerate(sites):
         if s_ in link and link[s_] in sites:
             parents[i] = sites.index(link[s_])
-    return Scene(pos, parents, feet, floor, axes=axes, root=hip, rate=st.rate_hz, contact=con)
+    sc = Scene(pos, parents, feet, floor, axes=axes, root=hip, rate=st.rate_hz, contact=con)
+    sc.step = int(np.median(np.diff(idx))) if F > 1 else 1
+    return sc
 
 
 def load_scene(path: str, frames_spec=None, panels=None, animation=None) -> Scene:
@@ -238,7 +244,10 @@ def load_scene(path: str, frames_spec=None, panels=None, animation=None) -> Scen
     if ext == ".bvh":
         from .bvh import load
         m = load(path)
-        return motion_scene(m, parse_frames(frames_spec, m.frames, panels))
+        idx = parse_frames(frames_spec, m.frames, panels)
+        sc = motion_scene(m, idx)
+        sc.step = int(np.median(np.diff(idx))) if len(idx) > 1 else 1
+        return sc
     if ext in (".glb", ".gltf"):
         return gltf_scene(path, frames_spec, panels, animation)
     if ext == ".m7":
@@ -367,10 +376,12 @@ def render(scene: Scene, view: str = "front", size=(960, 320), gif: bool = False
         jy = J @ up - (0 if view != "top" else (rootc[f] @ up))
         px, py = to_px(jx, jy, k)
         lw = max(1, int(round(min(W / n_pan, H) / 150)))
+        if scene.verts is not None:
+            lw = max(1, lw - 1)          # over a body: a thinner skeleton
         for j, p in enumerate(scene.parents):
             if p >= 0 and vis[j] and vis[p] and np.isfinite(px[[j, p]]).all() and np.isfinite(py[[j, p]]).all():
                 draw.line([(px[p], py[p]), (px[j], py[j])], fill=_BONE if scene.axes is None else (185, 185, 195), width=lw + 1 if scene.axes is None else lw)
-        r = lw + 1
+        r = lw + 1 if scene.verts is None else lw
         if scene.axes is not None:
             L = 0.15
             cols = [(220, 40, 40), (40, 170, 40), (40, 80, 220)]
@@ -420,8 +431,9 @@ def preview(path: str, out: str, frames: str | None = None, view: str = "front",
     import io
     buf = io.BytesIO()
     if gif:
-        dur = int(round(1000.0 / max(scene.rate, 1e-3) * (1 if frames is None else 1)))
-        pal = [im.convert("P", palette=0, colors=64) for im in imgs]
+        dur = int(round(1000.0 * scene.step / max(scene.rate, 1e-3)))
+        from PIL import Image
+        pal = [im.quantize(colors=48, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE) for im in imgs]
         pal[0].save(buf, format="GIF", save_all=True, append_images=pal[1:], duration=max(dur, 20),
                     loop=0, optimize=False)
     else:
