@@ -465,23 +465,33 @@ def read_header(path: str) -> dict:
             f.close()
 
 
-def read_raw(path: str) -> tuple[dict, bytes]:
-    """(header, the raw device bytes of every complete chunk, concatenated)."""
+def read_records(path: str) -> Iterator[tuple]:
+    """Every complete record after the header, in file order:
+    ("data", t_mono, bytes) | ("marker", t_mono, kind, text) | ("end", summary dict)."""
     f, where = _open_input(path)
     try:
         sc = _Scanner(f, where)
-        h = sc.header()
-        parts = []
+        sc.header()
         while True:
             rec = sc.next()
             if rec is None:
-                break
-            if rec[0] == TAG_DATA:
-                parts.append(rec[1][8:])
-        return h, b"".join(parts)
+                return
+            tag, payload = rec
+            if tag == TAG_DATA:
+                yield ("data", _F64.unpack_from(payload)[0], bytes(payload[8:]))
+            elif tag == TAG_MARKER:
+                m = json.loads(bytes(payload[8:]).decode())
+                yield ("marker", _F64.unpack_from(payload)[0], m.get("kind"), m.get("text", ""))
+            elif tag == TAG_END:
+                yield ("end", json.loads(bytes(payload).decode()))
     finally:
         if f is not sys.stdin.buffer:
             f.close()
+
+
+def read_raw(path: str) -> tuple[dict, bytes]:
+    """(header, the raw device bytes of every complete chunk, concatenated)."""
+    return read_header(path), b"".join(r[2] for r in read_records(path) if r[0] == "data")
 
 
 class _Assembler:

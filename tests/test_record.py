@@ -323,3 +323,43 @@ def test_open_error_messages():
         msg = str(describe_open_error(port, exc))
         assert msg.startswith(port) and text in msg and "\n" not in msg
     assert "no such port" in str(describe_open_error("/dev/ttyUSB97", OSError(E.ENOENT, "x")))
+
+
+@pytest.mark.slow
+def test_reference_emulator_unplugged_and_replugged_on_the_same_link(shared, tmp_path):
+    fobemu = shared("tools", "fobemu.py")
+    cap = shared("data", "captures", "dataset-1_kick_normal_001.fob")
+    link = str(tmp_path / "flock")
+
+    def start(*extra):
+        p = subprocess.Popen([sys.executable, str(fobemu), str(cap), "--rate", "30", "--link", link, *extra],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        p.stdout.readline()
+        return p
+    em1 = start("--disconnect-after", "1.5")
+    out = tmp_path / "u.m7"
+    rec = record("--port", link, "-o", str(out), "--duration", "7", wait=False)
+    em2 = None
+    try:
+        em1.wait(15)                       # unplugged
+        time.sleep(1.0)
+        em2 = start()                      # plugged back in: same path
+        _, err = rec.communicate(timeout=30)
+        assert rec.returncode == 0, err
+    finally:
+        for p in (em1, em2):
+            if p is not None and p.poll() is None:
+                p.terminate()
+                p.wait(5)
+    recs = list(m7log.read_records(str(out)))
+    kinds = [r[2] for r in recs if r[0] == "marker"]
+    assert kinds == ["gap", "reconnect"]
+    gap_at = next(i for i, r in enumerate(recs) if r[0] == "marker")
+    before = b"".join(r[2] for r in recs[:gap_at] if r[0] == "data")
+    after = b"".join(r[2] for r in recs[gap_at:] if r[0] == "data")
+    src = cap.read_bytes()
+    # both halves are contiguous runs of the capture (the new unit starts the take again)
+    assert_is_prefix_run(before, src)
+    assert_is_prefix_run(after, src)
+    s = m7log.read_streams(str(out))
+    assert s.markers[0][1] == "gap" and s.frames > 100
