@@ -272,12 +272,12 @@ def _human(character, P, roles, b: _Builder) -> Body:
     top = P[neck]
     H = top[1] - pelvis[1]
     heights = (pts[:, 1] - pelvis[1]) / max(H, 1e-6)
-    half_hip = max(0.5 * hip_w + 0.075 * k, 0.15 * k)
-    half_sh = max(0.42 * sh_w, 0.15 * k)
+    half_hip = max(0.5 * hip_w + 0.06 * k, 0.14 * k)
+    half_sh = max(0.48 * sh_w, 0.165 * k)
     # width profile over normalized height: pelvis, waist, chest, shoulders, neck
     hp = np.array([0.0, 0.18, 0.45, 0.72, 0.9, 1.0])
-    wp = np.array([0.9 * half_hip, half_hip, 0.84 * half_hip, 1.0 * half_sh, 0.95 * half_sh, 0.45 * half_sh])
-    dp = np.array([0.095, 0.105, 0.095, 0.11, 0.095, 0.06]) * k
+    wp = np.array([0.95 * half_hip, 1.0 * half_hip, 0.9 * half_sh, 1.0 * half_sh, 0.97 * half_sh, 0.42 * half_sh])
+    dp = np.array([0.095, 0.105, 0.095, 0.115, 0.1, 0.06]) * k
     ra = np.interp(heights, hp, wp)
     rb_ratio = np.interp(heights, hp, dp) / ra
     # build the torso tube along the chain with varying width/depth
@@ -363,7 +363,7 @@ def _human(character, P, roles, b: _Builder) -> Body:
         l2 = np.linalg.norm(P[ft] - P[ll])
         bl = 0.06 * k
         top_leg = P[ul] + 0.06 * k * Y
-        _capsule_part(b, [top_leg, P[ul], P[ll], P[ft]], [0.085 * k, 0.082 * k, 0.052 * k, 0.04 * k],
+        _capsule_part(b, [top_leg, P[ul], P[ll], P[ft]], [0.078 * k, 0.078 * k, 0.05 * k, 0.04 * k],
                       [(-1.0, {hips: 0.6, ul: 0.4}), (0.0, {hips: 0.5, ul: 0.5}), (0.06 * k, {ul: 0.8, hips: 0.2}),
                        (0.16 * k, {ul: 1.0}), (0.06 * k + l1 - bl, {ul: 1.0}), (0.06 * k + l1, {ul: 0.5, ll: 0.5}),
                        (0.06 * k + l1 + bl, {ll: 1.0}), (0.06 * k + l1 + l2 - 0.035 * k, {ll: 1.0}),
