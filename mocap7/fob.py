@@ -27,7 +27,7 @@ Decoding rules (vectorised over the whole byte array):
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -187,7 +187,10 @@ class Decoder:
     birds : number of birds S; addresses 1..S (or `addresses`), column = address order.
     full_scale_in : position full scale (36, 72, 144 inches).
     counters : frames, complete_frames, missing_records (per-bird list),
-        resyncs, bytes_discarded, rejected_records, records, bytes.
+        resyncs (runs of discarded bytes), bytes_discarded, rejected_records
+        (record candidates rejected: a stray phase bit also makes a phantom
+        candidate, so one noise hit may count 2), records (accepted), bytes.
+    `feed` returns the frames finished by the data; `flush` ends the stream.
     """
 
     def __init__(self, birds: int = 7, full_scale_in: float = 144.0, addresses=None):
@@ -234,7 +237,6 @@ class Decoder:
 
     def feed(self, data: bytes) -> FrameBatch:
         """Decode `data` (continuing the stream); return the frames it finished."""
-        S = self.birds
         self.counters["bytes"] += len(data)
         buf = self._buf + bytes(data)
         base = self._buf_off
