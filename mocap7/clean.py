@@ -181,40 +181,72 @@ def _ffill(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 def detect_spikes(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, spike_m: float, spike_deg: float,
                   report: dict) -> np.ndarray:
-    """Mark as invalid samples that jump away from their neighbours' cubic prediction.
+    """Mark as invalid the short jumps no body makes (1 to 3 samples).
 
-    Prediction from frames t-2, t-1, t+1, t+2 (all must be valid):
-    p_hat = (-p[t-2] + 4 p[t-1] + 4 p[t+1] - p[t+2]) / 6."""
+    Position: a run of L <= 3 samples is a spike when every sample of it lies
+    more than `spike_m` from the cubic Hermite bridge between the two good
+    samples on each side (their positions and velocities), and for L > 1 the
+    run is displaced as one (a tracker glitch shifts a short stretch by about
+    the same vector). A genuine fast motion stays close to such a bridge: a
+    waving hand deviates by ~2 cm over 4 frames at 30 Hz, a kick by < 5 cm.
+    Orientation: a sample further than `spike_deg` from both neighbours,
+    beyond half the neighbours' own separation."""
     F = pos.shape[0]
     bad = np.zeros(valid.shape, dtype=bool)
-    if F < 5:
-        report["spikes"] = 0
-        return valid
     p = np.nan_to_num(pos)
-    pred = (-p[:-4] + 4 * p[1:-3] + 4 * p[3:-1] - p[4:]) / 6.0
-    res = np.linalg.norm(p[2:-2] - pred, axis=-1)
-    nb_ok = valid[:-4] & valid[1:-3] & valid[3:-1] & valid[4:]
-    q = np.nan_to_num(quat)
-    # orientation: angle to the slerp midpoint of the two neighbours
-    qm = Q.slerp(q[1:-3], q[3:-1], 0.5)
-    ang = np.degrees(Q.angle_between(Q.normalize(q[2:-2] + 1e-12), qm))
-    cand_p = nb_ok & valid[2:-2] & (res > spike_m)
-    cand_q = nb_ok & valid[2:-2] & valid[1:-3] & valid[3:-1] & (ang > spike_deg)
-    # a spike also disturbs its neighbours' residuals (by 4/6): keep local maxima
-    r = np.where(cand_p, res, 0.0)
-    rp = np.pad(r, ((1, 1), (0, 0)))
-    locmax = (r >= rp[:-2]) & (r >= rp[2:])
-    bad[2:-2] = (cand_p & locmax) | cand_q
-    # a sample far from BOTH neighbours (isolated jump) where the cubic is not available
-    d_prev = np.full(valid.shape, np.inf)
-    d_next = np.full(valid.shape, np.inf)
-    d_prev[1:] = np.linalg.norm(p[1:] - p[:-1], axis=-1)
-    d_next[:-1] = np.linalg.norm(p[:-1] - p[1:], axis=-1)
-    d_prev[1:][~(valid[1:] & valid[:-1])] = np.inf
-    d_next[:-1][~(valid[:-1] & valid[1:])] = np.inf
-    iso = valid & (np.minimum(d_prev, d_next) > 3 * spike_m) & np.isfinite(np.minimum(d_prev, d_next))
-    bad |= iso
+    cands = []
+    for L in (1, 2, 3):
+        n = F - L - 3          # starts a = 2 .. F-L-2
+        if n <= 0:
+            continue
+        a0 = 2
+        pm2, pm1 = p[a0 - 2:a0 - 2 + n], p[a0 - 1:a0 - 1 + n]
+        pp1, pp2 = p[a0 + L:a0 + L + n], p[a0 + L + 1:a0 + L + 1 + n]
+        ok = (valid[a0 - 2:a0 - 2 + n] & valid[a0 - 1:a0 - 1 + n] & valid[a0 + L:a0 + L + n]
+              & valid[a0 + L + 1:a0 + L + 1 + n])
+        T = L + 1.0
+        v0 = (pm1 - pm2) * T
+        v1 = (pp2 - pp1) * T
+        devs = []
+        for i in range(1, L + 1):
+            s = i / T
+            h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+            bridge = h00 * pm1 + h10 * v0 + h01 * pp1 + h11 * v1
+            ok &= valid[a0 + i - 1:a0 + i - 1 + n]
+            devs.append(p[a0 + i - 1:a0 + i - 1 + n] - bridge)
+        D = np.stack(devs)                       # (L, n, S, 3)
+        mag = np.linalg.norm(D, axis=-1)         # (L, n, S)
+        # the bridge is less sure across a sharp change of velocity: widen the bar there
+        thr = spike_m + 0.25 * np.linalg.norm(v1 - v0, axis=-1) / T
+        cond = ok & np.all(mag > thr, axis=0)
+        if L > 1:
+            mean = D.mean(axis=0)
+            spread = np.max(np.linalg.norm(D - mean, axis=-1), axis=0)
+            cond &= spread < 0.35 * np.linalg.norm(mean, axis=-1)
+        score = np.where(cond, np.min(mag, axis=0), 0.0)
+        for a, k in np.argwhere(cond):
+            cands.append((float(score[a, k]), int(a + a0), L, int(k)))
+    # a spike also bends the bridges of the runs next to it: keep the best
+    # explanation, then only runs that do not touch an accepted one
+    cands.sort(reverse=True)
+    taken = np.zeros(valid.shape, dtype=bool)
+    for sc, a, L, k in cands:
+        lo, hi = max(0, a - 1), min(F, a + L + 1)
+        if taken[lo:hi, k].any():
+            continue
+        taken[lo:hi, k] = True
+        bad[a:a + L, k] = True
+    n_pos = int(bad.sum())
+    if F >= 3:
+        q = np.nan_to_num(quat)
+        d_prev = np.degrees(Q.angle_between(q[1:-1], q[:-2]))
+        d_next = np.degrees(Q.angle_between(q[1:-1], q[2:]))
+        span = np.degrees(Q.angle_between(q[:-2], q[2:]))
+        okq = valid[1:-1] & valid[:-2] & valid[2:]
+        badq = okq & (np.minimum(d_prev, d_next) - 0.5 * span > spike_deg)
+        bad[1:-1] |= badq
     report["spikes"] = int(bad.sum())
+    report["spikes_position"] = n_pos
     return valid & ~bad
 
 
@@ -281,7 +313,7 @@ def lowpass(x: np.ndarray, rate_hz: float, cutoff_hz: float | None, axis: int = 
 
 
 def clean(s: SensorStreams, *, smooth_hz: float | None = 6.0, max_fill_s: float = 0.5,
-          spike_m: float = 0.06, spike_deg: float = 25.0, report: dict | None = None):
+          spike_m: float = 0.045, spike_deg: float = 25.0, report: dict | None = None):
     """The whole cleaning chain. Returns (cleaned SensorStreams with every
     sample valid and filled, report dict, long-gap mask (F, S))."""
     report = {} if report is None else report

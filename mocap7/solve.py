@@ -59,6 +59,8 @@ class SolveOptions:
     soft_reach_m: float = 0.004
     max_fill_s: float = 0.5
     ratio_tolerance: float = 0.06      # actor/character ratios within this are taken as 1
+    arm_swivel: str = "normal"          # normal | plane | mix (docs/solve.md)
+    leg_swivel: str = "normal"
 
 
 @dataclass
@@ -215,6 +217,12 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True) -> C.
         prior = np.asarray(C.SITE_PRIOR.get(s, (0, 0, 0))) * scale
         diffs.append(cal_pos[k] - gpos_T[bones[k]] - prior)
     c = np.mean(diffs, axis=0)
+    # refine with the strap sites' distances along and off each bone's axis
+    use = [k for k, s in enumerate(sites) if bones[k] >= 0 and s in C.SITE_DISTANCE
+           and not (s == "chest" and not chest_ok)]
+    axes = np.array([_site_axis(character, sites[k], grot_T, gpos_T) for k in use])
+    c, rms = C.place_skeleton(cal_pos[use], gpos_T[[bones[k] for k in use]], axes, [sites[k] for k in use], scale, c)
+    notes.append(f"skeleton placed among the sensors (strap-site residual rms {rms:.2f} sigma)")
     mount_off = np.zeros((len(sites), 3))
     mount_rot = np.tile(Q.IDENTITY, (len(sites), 1))
     for k, s in enumerate(sites):
@@ -234,6 +242,24 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True) -> C.
     ratios = {"arm": 1.0, "leg": 1.0, "spine": 1.0}
     return C.Calibration(window=(a, b), R_wt=R_wt, t_wt=t_wt, mount_rot=mount_rot, mount_off=mount_off,
                          sites=tuple(sites), bones=bones, actor=actor, ratios=ratios, up_source=src, notes=notes)
+
+
+def _site_axis(character, site, grot_T, gpos_T) -> np.ndarray:
+    """The bone axis a strap site's distances are measured along (T-pose world)."""
+    r = character.roles
+    if site in ("hip", "chest", "head"):
+        return np.array([0.0, 1.0, 0.0])
+    side = site.split("_")[0]
+    if site.endswith("hand"):
+        d = gpos_T[r[f"{side}_hand"]] - gpos_T[r[f"{side}_forearm"]]
+    else:
+        toe = r.get(f"{side}_toes")
+        foot = r[f"{side}_foot"]
+        if toe is not None:
+            d = gpos_T[toe] - gpos_T[foot]
+        else:
+            d = np.array([0.0, -0.5, 1.0])
+    return d / max(np.linalg.norm(d), 1e-9)
 
 
 def _lowest_foot_point(character, gpos_T) -> float:
@@ -364,7 +390,8 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
         ensure(ua)
         _solve_limb(sk, ua, fa, hd, p_wrist, g_hand, grot_T, gpos_T, G, P, set_global, ensure,
                     bend_motion=np.array([0.0, 0.0, 1.0]), kind="arm", D_body=D_c,
-                    twist_share=opts.forearm_twist, soft=opts.soft_reach_m, reach=reach, name=f"{side}_arm")
+                    twist_share=opts.forearm_twist, soft=opts.soft_reach_m, reach=reach, name=f"{side}_arm",
+                    method=opts.arm_swivel)
         # leg
         ul, ll, ft = roles[f"{side}_upper_leg"], roles[f"{side}_lower_leg"], roles[f"{side}_foot"]
         g_foot, p_ankle = bone_from(f"{side}_foot")
@@ -374,7 +401,8 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
         ensure(ul)
         _solve_limb(sk, ul, ll, ft, p_ankle, g_foot, grot_T, gpos_T, G, P, set_global, ensure,
                     bend_motion=np.array([0.0, 0.0, -1.0]), kind="leg", D_body=D_h,
-                    twist_share=0.0, soft=opts.soft_reach_m, reach=reach, name=f"{side}_leg")
+                    twist_share=0.0, soft=opts.soft_reach_m, reach=reach, name=f"{side}_leg",
+                    method=opts.leg_swivel)
     irep["unreachable_fraction"] = {k: round(float(v), 4) for k, v in reach.items()}
     # remaining joints: T-pose locals (already in loc)
     return loc, trans, irep
@@ -449,7 +477,7 @@ def _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_chest, sg
 
 
 def _solve_limb(sk, a, b, c, target, g_end, grot_T, gpos_T, G, P, set_global, ensure, *, bend_motion, kind,
-                D_body, twist_share, soft, reach, name):
+                D_body, twist_share, soft, reach, name, method="normal"):
     """Two-bone IK for joints a (base) - b (middle) - c (end) to put c at target."""
     F = target.shape[0]
     base = P[:, a]
@@ -464,6 +492,14 @@ def _solve_limb(sk, a, b, c, target, g_end, grot_T, gpos_T, G, P, set_global, en
     # hinge axis carried by the end sensor (hand or foot) from the T-pose
     n = Q.rotate(D_end, np.broadcast_to(hinge_T, (F, 3)))
     bend_n = np.cross(u, n)
+    if method == "plane":
+        # the end's flexion axis (its own copy of the direction the limb swings to) lies in the limb's plane
+        z = Q.rotate(D_end, np.broadcast_to(bend_motion, (F, 3)))
+        bend_n = -(z - np.sum(z * u, -1, keepdims=True) * u)
+    elif method == "mix":
+        z = Q.rotate(D_end, np.broadcast_to(bend_motion, (F, 3)))
+        bp = -(z - np.sum(z * u, -1, keepdims=True) * u)
+        bend_n = _unit(bend_n) + _unit(bp)
     w = np.clip(np.linalg.norm(bend_n, axis=-1) / 0.4, 0.0, 1.0)[:, None]
     if kind == "arm":
         pole = Q.rotate(D_body, np.broadcast_to(np.array([0.0, -1.0, -0.3]), (F, 3)))   # elbows down and back
