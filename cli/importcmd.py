@@ -41,8 +41,13 @@ def import_cmd(raw, out, fmt, rate, birds, full_scale, hemisphere, site_map, uni
     mocap7 import walk.fob -o walk.m7 --rate 30
     mocap7 import poses.csv --format csv --units cm --axes z,-x,-y -o take.m7
     """
-    from mocap7 import importer
+    import sys
 
+    from mocap7 import importer
+    from mocap7.errors import UsageError
+
+    if out == "-" and sys.stdout.isatty():
+        raise UsageError("refusing to write a binary log to a terminal (redirect stdout or use -o FILE)")
     md = importer.parse_meta(meta)
     if fmt == "fob":
         sites = importer.parse_map(site_map, birds)

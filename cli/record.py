@@ -45,8 +45,11 @@ def record_cmd(port, out, baud, birds, site_map, rate, full_scale, hemisphere, d
     mocap7 record --port /dev/ttyUSB0 -o - --duration 60 | mocap7 info -
     """
     from mocap7 import importer
+    from mocap7.errors import UsageError
     from mocap7.recorder import Recorder, RecordSettings
 
+    if out == "-" and sys.stdout.isatty():
+        raise UsageError("refusing to write a binary log to a terminal (redirect stdout or use -o FILE)")
     sites = importer.parse_map(site_map, birds)
     cfg = RecordSettings(port=port, out=out, baud=int(baud), birds=birds, sites=sites, rate_hz=rate,
                          full_scale_in=float(full_scale), hemisphere=hemisphere, duration=duration,

@@ -134,7 +134,7 @@ def test_kill_9_mid_take_keeps_every_complete_chunk(emu, tmp_path):
 def test_sigterm_closes_cleanly_with_a_summary(emu, tmp_path):
     e = emu(rate_hz=50)
     out = tmp_path / "s.m7"
-    p = record("--port", e.path, "-o", str(out), wait=False)
+    p = record("--port", e.path, "-o", str(out), "--calibrate-countdown", "0.5", wait=False)
     deadline = time.monotonic() + 20
     while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 5000):
         time.sleep(0.05)
@@ -142,8 +142,11 @@ def test_sigterm_closes_cleanly_with_a_summary(emu, tmp_path):
     _, err = p.communicate(timeout=20)
     assert p.returncode == 0, err
     assert b"recorded" in err and b"stopped" in err
+    assert b"calibration pose in 1" in err
     s = m7log.read_streams(str(out))
     assert s.meta["log_stats"]["clean_close"] and s.valid.all()
+    assert [(k, t) for _, k, t in s.markers] == [("calibration", "countdown")]
+    assert 0 < s.markers[0][0] < s.frames      # after the start, inside the take
     assert "stream" in e.commands and e.commands[-1] == "point"   # the stream was stopped
 
 
