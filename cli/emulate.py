@@ -25,6 +25,8 @@ def _stall(ctx, param, value):
 @click.argument("take", metavar="TAKE.m7|RAW.fob")
 @click.option("--rate", type=click.FloatRange(min=0.1, max=1000.0), default=None, metavar="HZ",
               help="Frames per second (default: the log's rate, or 30 for a raw capture).")
+@click.option("--birds", type=click.IntRange(1, 14), default=None,
+              help="Birds in a raw capture (default 7; a log says it itself).")
 @click.option("--link", default=None, metavar="PATH", help="Make PATH a symlink to the device (kept stable across reconnects).")
 @click.option("--loop", is_flag=True, help="Repeat the take when it ends.")
 @click.option("--exit-at-end", is_flag=True, help="Close the device and exit when the take ends.")
@@ -46,7 +48,7 @@ def _stall(ctx, param, value):
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the fault injection.")
 @click.option("--report", default=None, metavar="FILE.json", help="Write what was sent and injected on exit.")
 @domain_errors
-def emulate_cmd(take, rate, link, loop, exit_at_end, disconnect_after, reconnect_after, stall, bit_errors,
+def emulate_cmd(take, rate, birds, link, loop, exit_at_end, disconnect_after, reconnect_after, stall, bit_errors,
                 drop_bytes, missing, no_transmitter, silent, garbage, seed, report):
     """Play a take as a 7-bird flock in group mode on a pseudo-terminal: prints
     the device path on stdout, answers the configuration commands and streams
@@ -58,7 +60,8 @@ def emulate_cmd(take, rate, link, loop, exit_at_end, disconnect_after, reconnect
     """
     from mocap7 import emulator, m7log
 
-    data, birds = emulator.load_source(take)
+    data, log_birds = emulator.load_source(take)
+    birds = birds or log_birds
     if rate is None:
         rate = 30.0
         if data and open(take, "rb").read(len(m7log.MAGIC)) == m7log.MAGIC:
