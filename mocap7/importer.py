@@ -212,3 +212,28 @@ def import_csv(csv_path: str, out: str, rate_hz: float | None = None, units: str
         w.close({"source": "import-csv"})
     m7log._chmod_default(out)
     return header
+
+
+def open_take(path: str, rate_hz: float | None = None, birds: int = 7, full_scale_in: float = 144.0,
+              sites=None, hemisphere: str = "forward"):
+    """SensorStreams of a log, or of a raw `.fob` capture (decoded with the given settings).
+
+    A log's own header wins; the settings only apply to raw captures
+    (rate default 30 Hz). Raises DataError for anything else.
+    """
+    import tempfile
+
+    from .fileio import check_input_path
+
+    check_input_path(path, "take")
+    if path == "-":
+        return m7log.read_streams(path)
+    with open(path, "rb") as f:
+        head = f.read(len(m7log.MAGIC))
+    if head == m7log.MAGIC or path.endswith(".m7"):
+        return m7log.read_streams(path)
+    with tempfile.TemporaryDirectory(prefix="mocap7-") as d:
+        tmp = os.path.join(d, "take.m7")
+        import_fob(path, tmp, rate_hz=rate_hz or 30.0, birds=birds, full_scale_in=full_scale_in,
+                   sites=sites, hemisphere=hemisphere)
+        return m7log.read_streams(tmp)

@@ -251,3 +251,16 @@ def test_hemisphere_flip_and_spike_detection():
     keep = np.arange(F) != 150
     assert np.allclose(y[keep], x[keep])
     assert info.spikes_of(y) == [(150, 1)]
+
+
+def test_open_take_reads_logs_and_raw_captures(tmp_path):
+    raw, pos, _ = _raw(tmp_path)
+    s = importer.open_take(str(raw), rate_hz=50)
+    assert s.frames == 60 and s.rate_hz == 50.0 and s.valid.all()
+    out = tmp_path / "t.m7"
+    importer.import_fob(str(raw), str(out), rate_hz=25)
+    assert importer.open_take(str(out), rate_hz=50).rate_hz == 25.0    # the log's header wins
+    bad = tmp_path / "x.bvh"
+    bad.write_text("HIERARCHY\n")
+    with pytest.raises(DataError, match="not a Flock of Birds capture"):
+        importer.open_take(str(bad))
