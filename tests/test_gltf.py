@@ -229,8 +229,6 @@ def test_failure_midway_leaves_neither_gltf_nor_bin(tmp_path, monkeypatch):
     m = synthetic_motion(ch, 5)
     import mocap7.gltf as G
 
-    def boom(*a, **k):
-        raise OSError(28, "No space left on device")
     monkeypatch.setattr(G, "_json_bytes", lambda tree: (_ for _ in ()).throw(OutputError("x: disk full")))
     with pytest.raises(OutputError):
         write_gltf(str(tmp_path / "x.gltf"), m, ch)
@@ -406,6 +404,8 @@ def bvh_character(m: Motion):
 def test_validator_and_three_bvh_character(tmp_path):
     m = bvh.load(bandai_like_bvh(tmp_path))
     ch = bvh_character(m)
+    if ch.roles:
+        assert make_body(ch).positions.shape[0] > 5000, "the BVH character did not get the human body"
     p = tmp_path / "bvhchar.glb"
     write_gltf(str(p), m, ch, name="clip")
     assert_clean(p)

@@ -228,3 +228,31 @@ def test_robot_output_valid_three_and_everything_kept(robot, tmp_path):
     write_gltf(str(out2), m, ch, name="mocap", replace_animations=True)
     assert_clean(out2)
     assert len(json.loads(out2.read_text())["animations"]) == 1
+
+
+def test_external_image_is_embedded_and_kept(own_glb, tmp_path):
+    from PIL import Image
+    tree, bufs, _ = read_gltf(str(own_glb))
+    Image.new("RGB", (4, 4), (200, 30, 30)).save(tmp_path / "skin.png")
+    tree["images"] = [{"uri": "skin.png"}]
+    tree["samplers"] = [{}]
+    tree["textures"] = [{"source": 0, "sampler": 0}]
+    tree["materials"][0]["pbrMetallicRoughness"]["baseColorTexture"] = {"index": 0}
+    tree["buffers"] = [{"byteLength": len(bufs[0]), "uri": "man.bin"}]
+    (tmp_path / "man.bin").write_bytes(bufs[0])
+    src = tmp_path / "textured.gltf"
+    src.write_text(json.dumps(tree))
+    ch = load_gltf_character(str(src))
+    out = tmp_path / "out.glb"
+    write_gltf(str(out), jitter_motion(ch, 5), ch, name="t")
+    t2, b2, _ = read_gltf(str(out))
+    im = t2["images"][0]
+    assert "uri" not in im and im["mimeType"] == "image/png"
+    bv = t2["bufferViews"][im["bufferView"]]
+    data = b2[0][bv.get("byteOffset", 0):bv.get("byteOffset", 0) + bv["byteLength"]]
+    assert data == (tmp_path / "skin.png").read_bytes()
+    assert t2["textures"] == tree["textures"]
+    (tmp_path / "skin.png").unlink()
+    with pytest.raises(DataError, match="skin.png is missing"):
+        write_gltf(str(tmp_path / "out2.glb"), jitter_motion(ch, 5), ch)
+    assert not (tmp_path / "out2.glb").exists()

@@ -134,3 +134,13 @@ def test_cli_preview(walk_glb, tmp_path):
     assert "mocap7: error:" in r.output and "no such" in r.output and "Traceback" not in r.output
     r = CliRunner().invoke(cli, ["preview", str(walk_glb), "-o", str(tmp_path / "d.png"), "--frames", "a:b"])
     assert r.exit_code == 2 and "--frames" in r.output
+
+
+@pytest.mark.shared
+def test_robot_expressive_gif(shared, tmp_path):
+    robot = shared("data", "characters", "RobotExpressive.glb")
+    out = tmp_path / "robot.gif"
+    r = preview(str(robot), str(out), animation="Walking", frames="0::4", size="240x240", view="side")
+    im = Image.open(out)
+    assert im.size == (240, 240) and im.n_frames == r["frames"] > 3
+    assert not_blank(im.convert("RGB")) > 0.05
