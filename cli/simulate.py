@@ -27,6 +27,8 @@ def sidecar_path(take: str) -> str | None:
               help="Also write the ground-truth BVH (frame i = sample i, hold and blend included) "
                    "and TAKE.json (transmitter, mounts, injected faults).")
 @click.option("--raw", metavar="RAW.fob", help="Also write the raw RS-232 byte stream.")
+@click.option("--poses", metavar="POSES.npz",
+              help="Also write the noisy world sensor poses (cm, quaternion xyzw), for debugging a decoder.")
 @click.option("--noise", type=click.Choice(["clean", "realistic", "harsh"]), default="realistic",
               show_default=True, help="Sensor noise and fault level (docs/simulate.md).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of everything random.")
@@ -36,8 +38,8 @@ def sidecar_path(take: str) -> str | None:
 @click.option("--blend-s", type=float, default=1.0, show_default=True, help="Blend from the T-pose into the clip, seconds.")
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 @domain_errors
-def simulate_cmd(clip: str, take: str, truth: str | None, raw: str | None, noise: str, seed: int,
-                 rate_hz: float | None, calibration_s: float, blend_s: float, force: bool) -> None:
+def simulate_cmd(clip: str, take: str, truth: str | None, raw: str | None, poses: str | None, noise: str,
+                 seed: int, rate_hz: float | None, calibration_s: float, blend_s: float, force: bool) -> None:
     """Simulate a Flock of Birds take of a BVH clip: a T-pose hold, a blend,
     then the clip, seen by 7 sensors (hip, chest, head, hands, feet) with the
     real unit's frame, 14-bit words, hemisphere flips, range-dependent noise,
@@ -52,7 +54,7 @@ def simulate_cmd(clip: str, take: str, truth: str | None, raw: str | None, noise
     from mocap7.simulate import simulate, write_outputs
 
     side = sidecar_path(take) if truth else None
-    for p in (take, truth, raw, side):
+    for p in (take, truth, raw, side, poses):
         if p is not None:
             check_output_path(p, force=force)
     motion = bvh.load(clip)
@@ -68,10 +70,10 @@ def simulate_cmd(clip: str, take: str, truth: str | None, raw: str | None, noise
                 bar.update(done - last[0])
                 last[0] = done
             res = simulate(motion, progress=progress, **kw)
-            write_outputs(res, take, truth, raw, side, force=force)
+            write_outputs(res, take, truth, raw, side, force=force, poses_path=poses)
     else:
         res = simulate(motion, **kw)
-        write_outputs(res, take, truth, raw, side, force=force)
+        write_outputs(res, take, truth, raw, side, force=force, poses_path=poses)
     n = res.frames
     say(f"simulated {n} frames ({n / res.rate_hz:.1f} s at {res.rate_hz:.4g} Hz), noise {noise}, "
         f"seed {seed} -> {take}")

@@ -581,13 +581,23 @@ def simulate(motion: Motion, noise: str = "realistic", seed: int = 0, rate_hz: f
     return res
 
 
+def poses_npz_arrays(res: SimResult) -> dict:
+    """The noisy world sensor poses as the shared captures' NAME.poses.npz holds
+    them: position_cm (F, 7, 3), quat_xyzw (F, 7, 4), sites, rate_hz,
+    calibration_frames (2,)."""
+    return {"position_cm": res.noisy_pos * 100.0, "quat_xyzw": Q.to_xyzw(res.noisy_quat),
+            "sites": np.array(res.sites), "rate_hz": np.array(res.rate_hz),
+            "calibration_frames": np.array(res.calibration_frames, dtype=np.int64)}
+
+
 def write_outputs(res: SimResult, take_path: str, truth_path: str | None = None,
                   raw_path: str | None = None, sidecar_path: str | None = None,
-                  force: bool = False) -> None:
-    """Write the log (and the truth BVH, raw byte stream, JSON sidecar), atomically."""
+                  force: bool = False, poses_path: str | None = None) -> None:
+    """Write the log (and the truth BVH, raw byte stream, JSON sidecar, poses
+    .npz), atomically."""
     from . import bvh, m7log
     from .fileio import atomic_output, check_output_path
-    for p in (take_path, truth_path, raw_path, sidecar_path):
+    for p in (take_path, truth_path, raw_path, sidecar_path, poses_path):
         if p is not None:
             check_output_path(p, force=force)
     m7log.write_synthetic(take_path, res.header, res.data, res.rate_hz, res.markers, force=force)
@@ -599,6 +609,9 @@ def write_outputs(res: SimResult, take_path: str, truth_path: str | None = None,
     if sidecar_path is not None:
         with atomic_output(sidecar_path, force=force) as f:
             f.write((json.dumps(res.sidecar(), indent=1) + "\n").encode())
+    if poses_path is not None:
+        with atomic_output(poses_path, force=force) as f:
+            np.savez_compressed(f, **poses_npz_arrays(res))
 
 
 def simulate_file(clip_path: str, **kw) -> SimResult:

@@ -347,7 +347,8 @@ def test_cli_writes_take_truth_raw_and_sidecar(tmp_path, clip):
     bvh.write(str(src), clip)
     take, truth, raw = tmp_path / "take.m7", tmp_path / "truth.bvh", tmp_path / "take.fob"
     runner, cli = _cli()
-    args = ["simulate", str(src), "-o", str(take), "--truth", str(truth), "--raw", str(raw), "--seed", "5"]
+    args = ["simulate", str(src), "-o", str(take), "--truth", str(truth), "--raw", str(raw), "--seed", "5",
+            "--poses", str(tmp_path / "take.poses.npz")]
     res = runner.invoke(cli, args)
     assert res.exit_code == 0, res.stderr
     assert "simulated 210 frames" in res.stderr
@@ -357,7 +358,12 @@ def test_cli_writes_take_truth_raw_and_sidecar(tmp_path, clip):
     side = json.loads((tmp_path / "take.json").read_text())
     assert side["frames"] == 210 and side["noise"] == "realistic" and side["seed"] == 5
     assert set(side["mounts"]) == set(SITES)
-    assert raw.read_bytes() == S.simulate(bvh.load(str(src)), seed=5).data
+    again = S.simulate(bvh.load(str(src)), seed=5)
+    assert raw.read_bytes() == again.data
+    z = np.load(tmp_path / "take.poses.npz")
+    assert z["position_cm"].shape == (210, 7, 3) and z["quat_xyzw"].shape == (210, 7, 4)
+    np.testing.assert_allclose(z["position_cm"], again.noisy_pos * 100)
+    assert list(z["sites"]) == list(SITES) and list(z["calibration_frames"]) == [0, 60]
     # outputs exist: refuse without --force, one line, exit 5
     res = runner.invoke(cli, args)
     assert res.exit_code == 5
