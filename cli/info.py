@@ -14,8 +14,10 @@ from .common import domain_errors, say
               help="One JSON object on stdout (frames, rate_hz, birds, duration_s, missing_records, "
                    "resyncs, markers, valid_fraction, dropouts, suspected_spikes, hemisphere_flips, "
                    "bytes_discarded, gaps, ...).")
+@click.option("--plot", "plot", default=None, metavar="OUT.png",
+              help="Also draw per-sensor position traces and a validity strip (.png, .svg, .pdf).")
 @domain_errors
-def info_cmd(take: str, as_json: bool) -> None:
+def info_cmd(take: str, as_json: bool, plot: str | None) -> None:
     """Duration, measured rate, birds and sites, per-bird data quality (valid
     fraction, dropouts, suspected spikes, hemisphere flips), resyncs, bytes
     discarded, gaps and markers of a log ('-' = stdin).
@@ -23,8 +25,13 @@ def info_cmd(take: str, as_json: bool) -> None:
     \b
     mocap7 info take01.m7
     mocap7 info take01.m7 --json | jq .missing_records
+    mocap7 info take01.m7 --plot take01.png
     """
     from mocap7 import info, m7log
+    if plot:
+        from mocap7 import fileio, plots
+        plots.plot_format(plot)
+        fileio.check_output_path(plot)
 
     s = m7log.read_streams(take)
     d = info.take_stats(s)
@@ -35,6 +42,8 @@ def info_cmd(take: str, as_json: bool) -> None:
         click.echo(json.dumps(d, sort_keys=True))
     else:
         click.echo(info.format_stats(d))
+    if plot:
+        plots.plot_take(s, d, plot, title=take)
 
 
 COMMANDS = [info_cmd]
