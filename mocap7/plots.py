@@ -142,7 +142,7 @@ def plot_take(s: SensorStreams, stats: dict, out: str, title: str | None = None,
                        lw=1.4 if calib else 0.9, ls="--")
         axes[0].annotate(m["kind"], (tm, 1.0), xycoords=("data", "axes fraction"), fontsize=7,
                          color=COLORS["calibration"] if calib else COLORS["marker"], va="bottom")
-    axes[0].set_xlim(0.0, t_end)
+    axes[0].set_xlim(-0.01 * t_end, t_end)      # a marker at 0 s stays visible
 
     handles = [Line2D([], [], color=COLORS[c], lw=1.2, label=f"{c} (cm)") for c in "xyz"] + [
         Patch(color=COLORS["dropout"], label=f"dropout ({stats.get('missing_records', 0)} records)"),
