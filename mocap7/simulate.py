@@ -477,7 +477,7 @@ def _corrupt(data: bytes, rate: float, rng) -> tuple[bytes, list]:
 
 def simulate(motion: Motion, noise: str = "realistic", seed: int = 0, rate_hz: float | None = None,
              calibration_s: float = 2.0, blend_s: float = 1.0, source: str = "clip",
-             progress=None) -> SimResult:
+             progress=None, character=None) -> SimResult:
     """Simulate a take of `motion` (see the module docstring).
 
     motion: the clip (any units, Y up). noise: "clean" | "realistic" | "harsh".
@@ -485,7 +485,9 @@ def simulate(motion: Motion, noise: str = "realistic", seed: int = 0, rate_hz: f
     rate_hz: output sample rate (None: the clip's). calibration_s / blend_s:
     the T-pose hold and the blend, seconds. source: the clip's name for
     messages and the sidecar. progress: optional callable(stage: str, done: int,
-    total: int) for long clips.
+    total: int), called after each of the 6 stages. character: the clip
+    skeleton's `Character` when the caller has it (default: built by rule,
+    `character_from_skeleton(skel, motion=motion)`).
     """
     from . import fob
 
@@ -506,7 +508,9 @@ def simulate(motion: Motion, noise: str = "realistic", seed: int = 0, rate_hz: f
 
     rng = np.random.default_rng(seed)
     rng_mount, rng_tx, rng_noise, rng_bits = (np.random.default_rng(s) for s in rng.integers(0, 2 ** 63, 4))
-    ch = _character(motion, source)
+    ch = _character(motion, source) if character is None else character
+    if any(r not in ch.roles for r in SITE_ROLES.values()):
+        raise CharacterError(f"{source}: the character lacks a joint for a sensor site")
     truth, H, B = build_truth(motion, ch, float(rate_hz), calibration_s, blend_s)
     step("pose", 1)
     skel = truth.skeleton
