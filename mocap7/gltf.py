@@ -315,7 +315,7 @@ def glb_bytes(tree: dict, blob: bytes) -> bytes:
 
 def _default_name(path: str) -> str:
     base = os.path.basename(path)
-    stem = base.split(".")[0] if base not in ("-", "") else "take"
+    stem = os.path.splitext(base)[0] if base not in ("-", "") else "take"
     return stem or "take"
 
 

@@ -159,10 +159,7 @@ class GltfAsset:
         S = np.ones((F, N, 3))
         R[..., 0] = 1.0
         for i, n in enumerate(self.tree.get("nodes", [])):
-            if "matrix" in n:
-                M = node_local_matrix(n)
-                r, p, s = _decompose(M, f"node {i}") if np.linalg.det(M[:3, :3]) > 0 else (Q.IDENTITY, M[:3, 3], 1.0)
-                T[:, i], R[:, i], S[:, i] = p, r, s
+            if "matrix" in n:      # not animatable; world_matrices uses the matrix itself
                 continue
             T[:, i] = n.get("translation", [0, 0, 0])
             R[:, i] = Q.from_xyzw(np.asarray(n.get("rotation", [0, 0, 0, 1]), float))
@@ -196,6 +193,9 @@ class GltfAsset:
         L[..., :3, :3] = Q.to_matrix(R) * S[..., None, :]
         L[..., :3, 3] = T
         L[..., 3, 3] = 1.0
+        for i, n in enumerate(self.tree.get("nodes", [])):
+            if "matrix" in n:
+                L[:, i] = node_local_matrix(n)
         W = np.empty_like(L)
         for i in self.order:
             p = self.parents[i]

@@ -4,7 +4,7 @@
   * a BVH: its skeleton;
   * a glTF/GLB: its skinned meshes (flat-shaded, painter's algorithm) and
     the skin's joints, posed by its first animation (or `animation=`);
-  * a .m7 log: the raw sensor positions and orientations (a short axis
+  * a .m7 log (or a raw .fob capture, 30 Hz, 7 birds): the raw sensor positions and orientations (a short axis
     triad per sensor), in a Y-up frame made from the transmitter's
     (+X forward, +Y right, +Z down -> up = -Z).
 Every picture has the floor (y = 0 for motion; the lowest foot sensor for a
@@ -206,8 +206,8 @@ def gltf_scene(path: str, frames_spec, panels, animation=None) -> Scene:
 
 
 def log_scene(path: str, frames_spec, panels) -> Scene:
-    from .m7log import read_streams
-    st = read_streams(path)
+    from .importer import open_take
+    st = open_take(path)
     idx = parse_frames(frames_spec, st.frames, panels)
     T = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])  # transmitter -> Y-up
     F = len(idx)
@@ -250,9 +250,9 @@ def load_scene(path: str, frames_spec=None, panels=None, animation=None) -> Scen
         return sc
     if ext in (".glb", ".gltf"):
         return gltf_scene(path, frames_spec, panels, animation)
-    if ext == ".m7":
+    if ext in (".m7", ".fob"):
         return log_scene(path, frames_spec, panels)
-    raise UsageError(f"{path}: preview reads .bvh, .glb, .gltf or .m7, not {ext or 'no extension'}")
+    raise UsageError(f"{path}: preview reads .bvh, .glb, .gltf, .m7 or .fob, not {ext or 'no extension'}")
 
 
 # ---------------------------------------------------------------- drawing
