@@ -256,3 +256,25 @@ def test_external_image_is_embedded_and_kept(own_glb, tmp_path):
     with pytest.raises(DataError, match="skin.png is missing"):
         write_gltf(str(tmp_path / "out2.glb"), jitter_motion(ch, 5), ch)
     assert not (tmp_path / "out2.glb").exists()
+
+
+def test_a_pose_bind_gets_a_t_pose(tmp_path):
+    """A model bound in an A-pose (arms 45 degrees down): the character's
+    T-pose has the arms straight out along +-X."""
+    ch = humanoid()
+    s = ch.skeleton
+    tp = Q.identity((s.n,))
+    tp[s.index("LeftArm")] = Q.from_axis_angle([0, 0, 1.0], np.radians(-45))
+    tp[s.index("RightArm")] = Q.from_axis_angle([0, 0, 1.0], np.radians(45))
+    ch.tpose = tp
+    p = tmp_path / "apose.glb"
+    write_gltf(str(p), synthetic_motion(ch, 3), ch)
+    c2 = load_gltf_character(str(p))
+    _, P0 = fk(c2.skeleton, Q.identity((1, s.n)))
+    r = c2.roles
+    zero = P0[0, r["left_hand"]] - P0[0, r["left_upper_arm"]]
+    assert zero[1] < -0.3, "the zero pose should be the A-pose bind pose"
+    _, P = c2.tpose_fk()
+    for side, sign in (("left", 1), ("right", -1)):
+        arm = P[r[f"{side}_hand"]] - P[r[f"{side}_upper_arm"]]
+        np.testing.assert_allclose(arm / np.linalg.norm(arm), [sign, 0, 0], atol=0.02)
