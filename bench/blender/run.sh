@@ -11,7 +11,7 @@ if ! "$BVENV/bin/python" -c "import bpy" >/dev/null 2>&1; then
     echo "installing bpy into $BVENV (large download, once)"
     test -x "$BVENV/bin/python" || "$PY" -m venv "$BVENV"
     "$BVENV/bin/python" -m pip install -q --upgrade pip
-    "$BVENV/bin/python" -m pip install -q "numpy<2" bpy
+    "$BVENV/bin/python" -m pip install -q "numpy<2" "bpy==5.0.1"
 fi
 rm -rf "$WORK"
 mkdir -p "$WORK"
