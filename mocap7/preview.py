@@ -144,13 +144,11 @@ def foot_contacts(pos3: np.ndarray, dt: np.ndarray, floor: float) -> np.ndarray:
 
 
 def _hidden_roots(p: np.ndarray, parents, hips: int) -> list[int]:
-    """Ancestors of the hips that stay far (> 0.5 m) from them: a BVH's
-    joint_Root left at the origin."""
+    """Ancestors of the hips (a BVH's joint_Root, a game rig's root bone):
+    root-motion helpers on the floor, not part of the figure."""
     out, j = [], int(parents[hips]) if hips < len(parents) else -1
     while j >= 0:
-        d = np.linalg.norm((p[:, j] - p[:, hips])[:, [0, 2]], axis=-1)
-        if np.nanmax(d) > 0.5:
-            out.append(j)
+        out.append(j)
         j = int(parents[j])
     return out
 
