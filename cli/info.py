@@ -33,8 +33,11 @@ def info_cmd(take: str, as_json: bool, plot: str | None) -> None:
         plots.plot_format(plot)
         fileio.check_output_path(plot)
 
-    s = m7log.read_streams(take)
-    d = info.take_stats(s)
+    if plot:
+        s = m7log.read_streams(take)
+        d = info.take_stats(s)
+    else:
+        d = info.log_stats(take)          # bounded memory for long takes
     if d["torn_tail_bytes"]:
         say(f"mocap7: warning: {take}: torn tail ({d['torn_tail_bytes']} bytes after the last "
             f"complete chunk ignored)")

@@ -276,10 +276,14 @@ class Decoder:
         pend = self._pending
         if acc.size == 0:
             return FrameBatch.empty(S)
-        idx = acc[:, None] + np.arange(DATA_BYTES)[None, :]
-        words = decode_words(b[idx]).astype(np.float64)
-        p = words[:, :3] * (self.full_scale_in / 32768.0)
-        q = words[:, 3:] / 32768.0
+        p = np.empty((acc.size, 3))
+        q = np.empty((acc.size, 4))
+        step = 1 << 18                   # bounded temporaries for huge feeds
+        for a in range(0, acc.size, step):
+            idx = acc[a:a + step, None] + np.arange(DATA_BYTES)[None, :]
+            words = decode_words(b[idx])
+            p[a:a + step] = words[:, :3] * (self.full_scale_in / 32768.0)
+            q[a:a + step] = words[:, 3:] * (1.0 / 32768.0)
         prev = np.empty_like(addr)
         prev[1:] = addr[:-1]
         prev[0] = pend.last_addr if pend is not None else 1 << 20

@@ -9,7 +9,7 @@ Heuristics (documented in docs/log-format.md, "info"):
     reported -p instead of p). ``hemisphere_flips`` counts those transitions;
     ``flipped_frames`` counts samples reported on the wrong side: of the two
     sides, the true one keeps the bird nearer the body's centre (the per-frame
-    median of all birds).
+    mean of the valid birds).
   * suspected spike: after undoing flips, a run of 1-3 valid samples that
     departs from the line between its neighbours by more than 4 cm with jumps
     in and out 2.5x larger than the motion around it (+2 cm).
@@ -18,8 +18,6 @@ Heuristics (documented in docs/log-format.md, "info"):
   * gap: a step in the frame times larger than max(0.25 s, 5 periods).
 """
 from __future__ import annotations
-
-import warnings
 
 import numpy as np
 
@@ -99,9 +97,11 @@ def take_stats(s: SensorStreams) -> dict:
     spike_list = []
     # the body's centre per frame (median of the reported birds): decides which
     # side of a bird's flips is the true one (a limb stays near the body)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)      # all-NaN frames
-        centre = np.nanmedian(s.pos, axis=1) if F else np.zeros((0, 3))
+    # (the mean of the valid birds: a flipped bird moves it far less than the 2|p|
+    # that separates its two sides)
+    n_valid = s.valid.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        centre = np.where(s.valid[..., None], s.pos, 0.0).sum(axis=1) / n_valid[:, None]
     for b in range(S):
         st_, ln = _runs(~s.valid[:, b])
         dropouts += [[int(a), b, int(n)] for a, n in zip(st_, ln)]
@@ -198,3 +198,23 @@ def format_stats(d: dict) -> str:
     elif not d["clean_close"]:
         L.append("log was not closed cleanly (recording interrupted); all chunks recovered")
     return "\n".join(L)
+
+
+def log_stats(path: str, block_frames: int = 50_000) -> dict:
+    """`take_stats` of a log read block by block (no quaternions kept, positions
+    as float32): a multi-hour log needs ~100 bytes per frame, not the whole file."""
+    from . import m7log
+
+    ts, ps, vs, mk = [], [], [], []
+    last = None
+    for b in m7log.iter_streams(path, block_frames=block_frames):
+        ts.append(b.t)
+        ps.append(b.pos.astype(np.float32))
+        vs.append(b.valid)
+        mk += b.markers
+        last = b
+    t = np.concatenate(ts)
+    pos = np.concatenate(ps)
+    light = SensorStreams(t, pos, np.empty(pos.shape[:2] + (0,)), np.concatenate(vs), last.sites,
+                          last.rate_hz, last.full_scale_m, mk, last.meta)
+    return take_stats(light)

@@ -264,3 +264,14 @@ def test_open_take_reads_logs_and_raw_captures(tmp_path):
     bad.write_text("HIERARCHY\n")
     with pytest.raises(DataError, match="not a Flock of Birds capture"):
         importer.open_take(str(bad))
+
+
+def test_streaming_stats_equal_whole_take_stats(shared):
+    cap = shared("data", "captures", "dataset-1_kick_normal_001.fob")
+    s = importer.open_take(str(cap), rate_hz=30)
+    import tempfile
+    with tempfile.TemporaryDirectory() as d:
+        p = os.path.join(d, "k.m7")
+        importer.import_fob(str(cap), p, rate_hz=30)
+        assert info.log_stats(p, block_frames=37) == info.take_stats(m7log.read_streams(p))
+    assert info.take_stats(s)["hemisphere_flips"] > 0
