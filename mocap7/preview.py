@@ -33,6 +33,28 @@ _BONE = (40, 60, 110)
 _JOINT = (200, 40, 40)
 _CONTACT = (240, 140, 20)
 _SKIN = np.array([150, 160, 178], dtype=float)
+_SHADES = 40          # flat-shading levels (so a GIF palette holds every colour exactly)
+_AXES_RGB = [(220, 40, 40), (40, 170, 40), (40, 80, 220)]
+_LINK = (185, 185, 195)
+_BONE_OVER_BODY = (60, 80, 150)
+
+
+def _skin_colours(level: np.ndarray) -> np.ndarray:
+    """Shade levels 0.._SHADES-1 -> (.., 3) uint8 colours of the body."""
+    shade = np.asarray(level, float) / (_SHADES - 1)
+    return np.clip(_SKIN * (0.45 + 0.75 * shade[..., None]), 0, 255).astype(np.uint8)
+
+
+def _palette_image():
+    """A 'P' image whose palette holds every colour render() draws."""
+    from PIL import Image
+    cols = [_BG, _FLOOR, (225, 225, 220), _BONE, _BONE_OVER_BODY, _JOINT, _CONTACT, (120, 60, 0),
+            _LINK] + _AXES_RGB + [tuple(int(v) for v in c) for c in _skin_colours(np.arange(_SHADES))]
+    flat = [v for c in cols for v in c]
+    flat += flat[-3:] * (256 - len(cols))
+    pal = Image.new("P", (1, 1))
+    pal.putpalette(flat)
+    return pal
 _MAX_PANELS = 12
 
 
@@ -360,7 +382,7 @@ def render(scene: Scene, view: str = "front", size=(960, 320), gif: bool = False
             depth = (tri.mean(axis=1) @ toward)[keep]
             shade = (0.35 + 0.65 * np.clip(np.abs(n[keep] @ (light * np.array([1, 1, 1]))), 0, 1))
             shade = 0.5 * shade + 0.5 * np.clip(facing[keep], 0, 1)
-            col = np.clip(_SKIN[None] * (0.45 + 0.75 * shade[:, None]), 0, 255).astype(int)
+            col = _skin_colours(np.round(np.clip(shade, 0, 1) * (_SHADES - 1))).astype(int)
             tx = tri[keep] @ right + off
             ty = tri[keep] @ up - (0 if view != "top" else (rootc[f] @ up))
             order = np.argsort(depth, kind="stable")
@@ -378,11 +400,12 @@ def render(scene: Scene, view: str = "front", size=(960, 320), gif: bool = False
             lw = max(1, lw - 1)          # over a body: a thinner skeleton
         for j, p in enumerate(scene.parents):
             if p >= 0 and vis[j] and vis[p] and np.isfinite(px[[j, p]]).all() and np.isfinite(py[[j, p]]).all():
-                draw.line([(px[p], py[p]), (px[j], py[j])], fill=_BONE if scene.axes is None else (185, 185, 195), width=lw + 1 if scene.axes is None else lw)
+                draw.line([(px[p], py[p]), (px[j], py[j])], fill=_LINK if scene.axes is not None else _BONE_OVER_BODY if scene.verts is not None else _BONE,
+                          width=lw + 1 if scene.axes is None and scene.verts is None else lw)
         r = lw + 1 if scene.verts is None else lw
         if scene.axes is not None:
             L = 0.15
-            cols = [(220, 40, 40), (40, 170, 40), (40, 80, 220)]
+            cols = _AXES_RGB
             for s in range(J.shape[0]):
                 if not (np.isfinite(px[s]) and np.isfinite(py[s])):
                     continue
@@ -431,7 +454,8 @@ def preview(path: str, out: str, frames: str | None = None, view: str = "front",
     if gif:
         dur = int(round(1000.0 * scene.step / max(scene.rate, 1e-3)))
         from PIL import Image
-        pal = [im.quantize(colors=48, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE) for im in imgs]
+        pim = _palette_image()
+        pal = [im.quantize(palette=pim, dither=Image.Dither.NONE) for im in imgs]
         pal[0].save(buf, format="GIF", save_all=True, append_images=pal[1:], duration=max(dur, 20),
                     loop=0, optimize=False)
     else:
