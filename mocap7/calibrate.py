@@ -143,10 +143,11 @@ def parse_window(spec: str, rate_hz: float, frames: int) -> tuple[int, int]:
     return fa, min(fb, frames)
 
 
-def find_tpose(pos: np.ndarray, sites, rate_hz: float, min_s: float = 0.6) -> tuple[int, int] | None:
+def find_tpose(pos: np.ndarray, sites, rate_hz: float, min_s: float = 0.6, near: int | None = None) -> tuple[int, int] | None:
     """Auto-detect a T-pose hold: all sensors still, hands spread wide at
     about shoulder height, upright. pos: (F, S, 3) transmitter frame.
-    Returns the longest qualifying window (frames) or None."""
+    Returns the qualifying window (frames) containing frame `near` (a
+    calibration marker) if given and found, else the longest, or None."""
     F = pos.shape[0]
     if F < 3:
         return None
@@ -171,14 +172,16 @@ def find_tpose(pos: np.ndarray, sites, rate_hz: float, min_s: float = 0.6) -> tu
     cosang = np.abs(np.sum(ax * hv, -1)) / np.maximum(np.linalg.norm(ax, axis=-1) * span, 1e-9)
     level = cosang < 0.3
     ok = still & spread & level
-    best, cur, start = None, 0, 0
-    for i in np.nonzero(np.diff(np.concatenate([[0], ok.astype(int), [0]])))[0].reshape(-1, 2):
-        a, b = int(i[0]), int(i[1])
-        if best is None or b - a > best[1] - best[0]:
-            best = (a, b)
-    if best is None or (best[1] - best[0]) < min_s * rate_hz:
+    wins = [(int(i[0]), int(i[1])) for i in np.nonzero(np.diff(np.concatenate([[0], ok.astype(int), [0]])))[0].reshape(-1, 2)]
+    wins = [w for w in wins if w[1] - w[0] >= min_s * rate_hz]
+    if near is not None:
+        # the hold that contains the marker, or the first one starting within 2 s after it
+        for w in wins:
+            if w[0] - 2 <= near < w[1] or 0 <= w[0] - near <= 2 * rate_hz:
+                return w
+    if not wins:
         return None
-    return best
+    return max(wins, key=lambda w: w[1] - w[0])
 
 
 # ------------------------------------------------------------------ up / heading
@@ -266,3 +269,90 @@ def world_frame(cal_pos: np.ndarray, sites, up: np.ndarray) -> np.ndarray:
     z = np.cross(x, up)
     M = np.stack([x, up, z])  # rows: world axes in transmitter coordinates
     return Q.from_matrix(M)
+
+
+# ------------------------------------------------------------------ actor proportions
+
+CHAINS = ("leg", "arm", "spine")
+RATIO_PRIOR_SIGMA = 0.15      # actor/character ratios are near 1 unless the data says otherwise
+RATIO_SNAP = 0.05             # within 5 %: the character's own proportions (the sensors cannot tell finer)
+
+
+def chain_of_joints(skel, roles: dict) -> np.ndarray:
+    """Chain index (0 leg, 1 arm, 2 spine) of each joint's bone (parent -> joint).
+
+    Leg: the root down to the hips (the hips' height) and the leg bones; arm:
+    the upper arm and forearm bones (their lengths end at the forearm and hand
+    joints); spine: the rest (spine, neck, head, clavicles). Joints without a
+    role take their parent's chain."""
+    J = skel.n
+    leg = {roles.get(f"{s}_{r}") for s in ("left", "right") for r in ("upper_leg", "lower_leg", "foot", "toes")}
+    arm = {roles.get(f"{s}_{r}") for s in ("left", "right") for r in ("forearm", "hand")}
+    hips = roles["hips"]
+    up_to_hips = set(skel.chain(hips))
+    role_joints = set(roles.values())
+    out = np.full(J, 2, dtype=int)
+    for j in range(J):
+        if j in up_to_hips or j in leg:
+            out[j] = 0
+        elif j in arm:
+            out[j] = 1
+        elif j not in role_joints and skel.parents[j] >= 0:
+            p = skel.parents[j]
+            # hand/foot children (fingers, toes' ends) scale with their limb
+            out[j] = out[p] if p not in up_to_hips else 2
+    return out
+
+
+def place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c0, fit_ratios=True, iters=12):
+    """Fit the actor at calibration: the skeleton's placement c and the
+    actor/character ratios of legs, arms and spine, from the sensors and the
+    strap sites' distances (least squares, Gauss-Newton).
+
+    cal_pos (S, 3) sensor positions (world, metres); bones (S,) joint per
+    sensor; axes (S, 3) bone axes; gpos_T (J, 3) character T-pose positions
+    (metres); chain (J,) chain index per joint. Returns (c, ratios (3,),
+    actor T-pose positions (J, 3) without c, rms)."""
+    J = gpos_T.shape[0]
+    V = np.empty_like(gpos_T)
+    for j in range(J):
+        p = parents[j]
+        V[j] = gpos_T[j] - (gpos_T[p] if p >= 0 else 0.0)
+    # A[chain, j] = sum of the bone vectors of that chain on j's path
+    A = np.zeros((3, J, 3))
+    for j in range(J):
+        p = parents[j]
+        if p >= 0:
+            A[:, j] = A[:, p]
+        A[chain[j], j] += V[j]
+    a_r = np.array([SITE_DISTANCE[s] for s in sites]) * scale
+    sa, sr = SITE_SIGMA
+    bones = np.asarray(bones)
+
+    def residual(x):
+        c, r = x[:3], x[3:]
+        P = np.einsum("k,kjd->jd", r, A)
+        v = cal_pos - c - P[bones]
+        along = np.sum(v * axes, axis=-1)
+        rad = np.linalg.norm(v - along[:, None] * axes, axis=-1)
+        res = [(along - a_r[:, 0]) / sa, (rad - a_r[:, 1]) / sr]
+        res.append((r - 1.0) / (RATIO_PRIOR_SIGMA if fit_ratios else 1e-6))
+        return np.concatenate(res)
+
+    x = np.concatenate([np.asarray(c0, dtype=float), np.ones(3)])
+    for _ in range(iters):
+        r0 = residual(x)
+        Jm = np.empty((r0.size, x.size))
+        for i in range(x.size):
+            dx = np.zeros_like(x)
+            dx[i] = 1e-5
+            Jm[:, i] = (residual(x + dx) - r0) / 1e-5
+        step, *_ = np.linalg.lstsq(Jm, -r0, rcond=None)
+        step[:3] = np.clip(step[:3], -0.05, 0.05)
+        step[3:] = np.clip(step[3:], -0.1, 0.1)
+        x = x + step
+        if np.linalg.norm(step) < 1e-6:
+            break
+    res = residual(x)
+    c, r = x[:3], x[3:]
+    return c, r, np.einsum("k,kjd->jd", r, A), float(np.sqrt(np.mean(res[:-3] ** 2))), A

@@ -88,21 +88,20 @@ def _timed(report, name):
 def _calibration_window(s: SensorStreams, opts: SolveOptions) -> tuple[tuple[int, int], str]:
     spec = (opts.calibration or "auto").strip().lower()
     F = s.frames
-    if spec == "marker" or spec == "auto":
+    if spec in ("marker", "auto"):
         marks = [i for (i, k, _) in s.markers if k == "calibration"]
-        if marks:
-            a = max(0, marks[0] - int(0.25 * s.rate_hz))
-            b = min(F, marks[0] + int(0.75 * s.rate_hz))
-            return (a, b), "marker"
-        if spec == "marker":
+        if spec == "marker" and not marks:
             raise CalibrationError("the take has no calibration marker (press Enter during `record`, "
                                    "or give --calibration auto or START-END in seconds)")
-    if spec == "auto" or spec == "marker":
-        w = C.find_tpose(s.pos, list(s.sites), s.rate_hz)
-        if w is None:
-            raise CalibrationError("no calibration pose found (no still T-pose with arms spread); "
-                                   "give the hold with --calibration START-END in seconds, e.g. --calibration 0-2")
-        return w, "auto"
+        near = marks[0] if marks else None
+        w = C.find_tpose(s.pos, list(s.sites), s.rate_hz, near=near)
+        if w is not None:
+            return w, ("marker" if marks else "auto")
+        if marks:
+            # no still T-pose found around the marker: trust the operator
+            return (max(0, marks[0]), min(F, marks[0] + int(round(1.0 * s.rate_hz)))), "marker"
+        raise CalibrationError("no calibration pose found (no still T-pose with arms spread); "
+                               "give the hold with --calibration START-END in seconds, e.g. --calibration 0-2")
     return C.parse_window(spec, s.rate_hz, F), "given"
 
 
@@ -217,31 +216,48 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True) -> C.
         prior = np.asarray(C.SITE_PRIOR.get(s, (0, 0, 0))) * scale
         diffs.append(cal_pos[k] - gpos_T[bones[k]] - prior)
     c = np.mean(diffs, axis=0)
-    # refine with the strap sites' distances along and off each bone's axis
+    # fit the actor (placement and leg/arm/spine ratios) with the strap sites' distances
     use = [k for k, s in enumerate(sites) if bones[k] >= 0 and s in C.SITE_DISTANCE
            and not (s == "chest" and not chest_ok)]
     axes = np.array([_site_axis(character, sites[k], grot_T, gpos_T) for k in use])
-    c, rms = C.place_skeleton(cal_pos[use], gpos_T[[bones[k] for k in use]], axes, [sites[k] for k in use], scale, c)
-    notes.append(f"skeleton placed among the sensors (strap-site residual rms {rms:.2f} sigma)")
+    chain = C.chain_of_joints(character.skeleton, roles)
+    c, r_fit, _, rms, A = C.place_actor(cal_pos[use], [bones[k] for k in use], [sites[k] for k in use], axes,
+                                        gpos_T, character.skeleton.parents, chain, scale, c)
+    r_used = np.where(np.abs(r_fit - 1.0) < C.RATIO_SNAP, 1.0, r_fit)
+    if np.any(r_used != r_fit):
+        # re-place with the snapped ratios held fixed
+        c, _, _, rms, _ = C.place_actor(cal_pos[use], [bones[k] for k in use], [sites[k] for k in use], axes,
+                                        _scaled_tpose(A, r_used), character.skeleton.parents, chain, scale, c,
+                                        fit_ratios=False)
+    P_act = _scaled_tpose(A, r_used)
+    notes.append(f"actor fitted among the sensors (strap-site residual rms {rms:.2f} sigma); "
+                 f"ratios leg/arm/spine measured {r_fit[0]:.3f}/{r_fit[1]:.3f}/{r_fit[2]:.3f}, "
+                 f"used {r_used[0]:.3f}/{r_used[1]:.3f}/{r_used[2]:.3f}")
     mount_off = np.zeros((len(sites), 3))
     mount_rot = np.tile(Q.IDENTITY, (len(sites), 1))
     for k, s in enumerate(sites):
         j = bones[k]
         if j < 0:
             continue
-        mount_off[k] = Q.inv_rotate(grot_T[j], cal_pos[k] - c - gpos_T[j])
+        mount_off[k] = Q.inv_rotate(grot_T[j], cal_pos[k] - c - P_act[j])
         mount_rot[k] = Q.mul(Q.conj(grot_T[j]), cal_q[k])
-    # floor: keep the character's own floor (its T-pose as defined) unless its feet are below y = 0
+    # floor: the character's own floor (its T-pose as defined) unless its feet are below y = 0,
+    # scaled with the actor's legs
     foot_low = _lowest_foot_point(character, gpos_T)
-    dy = -min(0.0, foot_low)
+    dy = -min(0.0, foot_low) * r_used[0]
     t_wt = -c + np.array([0.0, dy, 0.0])
-    # rotate translation into the transmitter->world map: p_w = R p_tx + t
-    actor = {"height_m": float(character.skeleton.units_m and (cal_pos[sites.index("head")][1] - min(cal_pos[sites.index("left_foot")][1], cal_pos[sites.index("right_foot")][1]) + 0.0) + 0.0)}
-    span = np.linalg.norm(cal_pos[sites.index("left_hand")] - cal_pos[sites.index("right_hand")])
-    actor["hand_sensor_span_m"] = float(span)
-    ratios = {"arm": 1.0, "leg": 1.0, "spine": 1.0}
-    return C.Calibration(window=(a, b), R_wt=R_wt, t_wt=t_wt, mount_rot=mount_rot, mount_off=mount_off,
-                         sites=tuple(sites), bones=bones, actor=actor, ratios=ratios, up_source=src, notes=notes)
+    actor = {"height_m": float(character.height_m * r_used[0]) if hasattr(character, "height_m") else 0.0,
+             "leg_ratio_measured": float(r_fit[0]), "arm_ratio_measured": float(r_fit[1]),
+             "spine_ratio_measured": float(r_fit[2]),
+             "hand_sensor_span_m": float(np.linalg.norm(cal_pos[sites.index("left_hand")] - cal_pos[sites.index("right_hand")]))}
+    ratios = {"leg": float(r_used[0]), "arm": float(r_used[1]), "spine": float(r_used[2])}
+    cal_obj = C.Calibration(window=(a, b), R_wt=R_wt, t_wt=t_wt, mount_rot=mount_rot, mount_off=mount_off,
+                            sites=tuple(sites), bones=bones, actor=actor, ratios=ratios, up_source=src, notes=notes)
+    return cal_obj
+
+
+def _scaled_tpose(A, r):
+    return np.einsum("k,kjd->jd", np.asarray(r, dtype=float), A)
 
 
 def _site_axis(character, site, grot_T, gpos_T) -> np.ndarray:
@@ -500,6 +516,8 @@ def _solve_limb(sk, a, b, c, target, g_end, grot_T, gpos_T, G, P, set_global, en
         z = Q.rotate(D_end, np.broadcast_to(bend_motion, (F, 3)))
         bp = -(z - np.sum(z * u, -1, keepdims=True) * u)
         bend_n = _unit(bend_n) + _unit(bp)
+    if method == "wrist":
+        bend_n = _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, bend_motion, soft)
     w = np.clip(np.linalg.norm(bend_n, axis=-1) / 0.4, 0.0, 1.0)[:, None]
     if kind == "arm":
         pole = Q.rotate(D_body, np.broadcast_to(np.array([0.0, -1.0, -0.3]), (F, 3)))   # elbows down and back
@@ -527,6 +545,43 @@ def _solve_limb(sk, a, b, c, target, g_end, grot_T, gpos_T, G, P, set_global, en
         # the end is not under the middle joint (a game rig's IK-style foot): set it directly
         ensure(sk.parents[c])
         set_global(c, Q.mul(D_end, grot_T[c]))
+
+
+import os as _os
+WRIST_SIGMA_DEG = tuple(float(x) for x in _os.environ.get("MOCAP7_WRIST_SIGMA", "12,20,45").split(","))
+
+
+def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, bend_motion, soft, K=24):
+    """The swivel that makes the wrist's rotation most probable: for candidate
+    elbow positions on the swivel circle, the hand's rotation relative to the
+    forearm is split about the T-pose forearm axis (twist), hinge axis
+    (deviation) and the third axis (flexion); the cost weighs each by its
+    human range (WRIST_SIGMA_DEG). Returns a bend direction (F, 3)."""
+    F = base.shape[0]
+    u = _unit(target - base)
+    a = np.cross(u, np.array([0.0, 0.0, 1.0]))
+    a = np.where(np.linalg.norm(a, axis=-1, keepdims=True) < 1e-6, np.cross(u, np.array([1.0, 0.0, 0.0])), a)
+    a = _unit(a)
+    b = np.cross(u, a)
+    axes = np.stack([dir2_T, hinge_T, _unit(np.cross(dir2_T, hinge_T))])
+    sig = np.radians(np.array(WRIST_SIGMA_DEG))
+    phis = np.linspace(0, 2 * np.pi, K, endpoint=False)
+    costs = np.empty((K, F))
+    for i, ph in enumerate(phis):
+        bd = np.cos(ph) * a + np.sin(ph) * b
+        mid, end, _, _ = ik.two_bone(base, target, L1, L2, bd, soft=soft, min_angle=np.radians(25))
+        _, D2 = ik.limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T)
+        W = Q.mul(Q.conj(D2), D_end)
+        rv = Q.to_rotvec(W)
+        comp = rv @ axes.T
+        costs[i] = np.sum((comp / sig) ** 2, axis=-1)
+    k = np.argmin(costs, axis=0)
+    fi = np.arange(F)
+    c0, cm, cp = costs[k, fi], costs[(k - 1) % K, fi], costs[(k + 1) % K, fi]
+    den = cm - 2 * c0 + cp
+    off = np.where(den > 1e-12, 0.5 * (cm - cp) / np.where(den > 1e-12, den, 1.0), 0.0)
+    ph = phis[k] + np.clip(off, -0.5, 0.5) * (2 * np.pi / K)
+    return np.cos(ph)[:, None] * a + np.sin(ph)[:, None] * b
 
 
 def _foot_lock(p_ankle, g_foot, rate_hz, ankle_T):
