@@ -349,8 +349,17 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
                 fk_from(a)
 
     # ---- root / hips
+    # retargeting (actor -> character): leg things scale about the floor origin
+    # by 1/r_leg (the root travels with the leg-length ratio), the trunk's
+    # targets relative to the hips by 1/r_spine, the hands relative to the
+    # shoulders by 1/r_arm. All ratios 1: the identity.
+    r_leg = cal.ratios.get("leg", 1.0)
+    r_arm = cal.ratios.get("arm", 1.0)
+    r_sp = cal.ratios.get("spine", 1.0)
+    irep["ratios"] = {"leg": r_leg, "arm": r_arm, "spine": r_sp}
     hips = roles["hips"]
-    g_h, p_h = bone_from("hip")
+    g_h, p_h_act = bone_from("hip")
+    p_h = p_h_act / r_leg
     anc = sk.chain(hips)[:-1]
     for a in anc:
         fk_from(a)
@@ -381,9 +390,11 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
     chest = roles["chest"]
     head = roles["head"]
     g_head, p_head = bone_from("head")
+    p_head = p_h + (p_head - p_h_act) / r_sp
     D_head = Q.mul(g_head, Q.conj(grot_T[head]))
     if chest_ok:
         g_c, p_c = bone_from("chest")
+        p_c = p_h + (p_c - p_h_act) / r_sp
         D_c = Q.mul(g_c, Q.conj(grot_T[chest]))
     else:
         # six sensors: the chest takes a share of the hips-to-head rotation
@@ -400,9 +411,15 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
         ua, fa, hd = roles[f"{side}_upper_arm"], roles[f"{side}_forearm"], roles[f"{side}_hand"]
         cl = roles.get(f"{side}_shoulder")
         g_hand, p_wrist = bone_from(f"{side}_hand")
+        if r_arm != 1.0 or r_sp != 1.0:
+            ensure(ua)
+            ua_act = p_h_act + (P[:, ua] - p_h) * r_sp
+            p_wrist = P[:, ua] + (p_wrist - ua_act) / r_arm
         if cl is not None and cl in sk.chain(ua):
             ensure(cl)
             _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_c, sgn)
+            for j in _chain_between(sk, cl, ua):
+                fk_from(j)          # the clavicle moved: refresh down to the shoulder
         ensure(ua)
         _solve_limb(sk, ua, fa, hd, p_wrist, g_hand, grot_T, gpos_T, G, P, set_global, ensure,
                     bend_motion=np.array([0.0, 0.0, 1.0]), kind="arm", D_body=D_c,
@@ -411,6 +428,7 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
         # leg
         ul, ll, ft = roles[f"{side}_upper_leg"], roles[f"{side}_lower_leg"], roles[f"{side}_foot"]
         g_foot, p_ankle = bone_from(f"{side}_foot")
+        p_ankle = p_ankle / r_leg
         if opts.foot_lock:
             p_ankle, contact = _foot_lock(p_ankle, g_foot, rate_hz, gpos_T[ft])
             irep[f"{side}_foot_contact_fraction"] = round(float(contact.mean()), 4)
