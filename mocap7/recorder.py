@@ -15,9 +15,11 @@ or flock leaves no file; a take that never delivered a byte is deleted.
 from __future__ import annotations
 
 import os
+import queue
 import select
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -48,6 +50,29 @@ class RecordSettings:
     reset: bool = True
     stall_timeout: float = STALL_TIMEOUT_S
     status_interval: float = 0.5
+
+
+class _PortReader(threading.Thread):
+    """Owns the port while streaming: every read -> ("data", t_mono, bytes) on the queue;
+    a vanished port -> ("error", t_mono, message) and the thread ends. Keeps
+    reading while the main thread writes and fsyncs, so a slow disk never
+    overruns the serial buffer."""
+
+    def __init__(self, dev: FlockDevice, q: "queue.Queue"):
+        super().__init__(daemon=True, name="mocap7-port-reader")
+        self.dev = dev
+        self.q = q
+        self.halt = threading.Event()
+
+    def run(self) -> None:
+        while not self.halt.is_set():
+            try:
+                data = self.dev.read_available(0.05)
+            except DeviceError as e:
+                self.q.put(("error", time.monotonic(), str(e)))
+                return
+            if data:
+                self.q.put(("data", time.monotonic(), data))
 
 
 class Recorder:
@@ -139,26 +164,28 @@ class Recorder:
         return found
 
     def _poll_stdin(self, now: float) -> None:
+        """Each newline on stdin (Enter) marks the calibration pose; never blocks."""
         f = self.stdin
         if f is None:
             return
         try:
-            r, _, _ = select.select([f], [], [], 0)
-        except (OSError, ValueError):
+            fd = f.fileno()
+            r, _, _ = select.select([fd], [], [], 0)
+            data = os.read(fd, 4096) if r else None
+        except (OSError, ValueError, AttributeError):
             self.stdin = None
             return
-        if not r:
+        if data is None:
             return
-        try:
-            line = f.readline()
-        except (OSError, ValueError):
-            line = ""
-        if not line:                     # EOF: no more keyboard
+        if not data:                     # EOF: no more keyboard
             self.stdin = None
             return
-        self.writer.marker(now, "calibration", line.strip())
-        self.calibrations += 1
-        self._say(f"calibration pose marked at {now - self._t0:.2f} s")
+        self._line = getattr(self, "_line", b"") + data
+        while b"\n" in self._line:
+            text, self._line = self._line.split(b"\n", 1)
+            self.writer.marker(now, "calibration", text.decode("utf-8", "replace").strip())
+            self.calibrations += 1
+            self._say(f"calibration pose marked at {now - self._t0:.2f} s")
 
     # ------------------------------------------------------------ main loop
     def record(self) -> dict:
@@ -184,6 +211,40 @@ class Recorder:
             if self.dev is not None:
                 self.dev.close()
 
+    def _start_reader(self) -> None:
+        self._reader = _PortReader(self.dev, self._q)
+        self._reader.start()
+
+    def _stop_reader(self) -> None:
+        r = getattr(self, "_reader", None)
+        if r is not None:
+            r.halt.set()
+            r.join(2.0)
+            self._reader = None
+
+    def _take(self, item) -> bool:
+        """Handle one item from the reader; False when the port was lost."""
+        kind, t, payload = item
+        if kind == "data":
+            self.writer.write_chunk(t, payload)
+            self.dec.feed(payload)
+            self._bytes += len(payload)
+            self._last_data = t
+            return True
+        self._stop_reader()
+        self._lost(t, "port vanished", payload)
+        return False
+
+    def _drain(self) -> bool:
+        ok = True
+        while True:
+            try:
+                item = self._q.get_nowait()
+            except queue.Empty:
+                return ok
+            if ok:
+                ok = self._take(item)
+
     def _run(self, found: dict) -> dict:
         c = self.cfg
         try:
@@ -196,11 +257,13 @@ class Recorder:
         end = t0 + c.duration if c.duration else None
         countdown_at = t0 + c.calibrate_countdown if c.calibrate_countdown else None
         last_count = None
+        self._q = queue.Queue()
+        self._bytes = 0
         self.dev.start_stream()
-        last_data = time.monotonic()
+        self._start_reader()
+        self._last_data = time.monotonic()
         last_status = 0.0
         connected = True
-        total_bytes = 0
         reason = "stopped"
         try:
             while not self._stop:
@@ -210,20 +273,23 @@ class Recorder:
                     break
                 if connected:
                     try:
-                        data = self.dev.read_available(0.05)
-                    except DeviceError as e:
-                        data = b""
-                        self._lost(now, "port vanished", str(e))
-                        connected = False
-                        continue
+                        item = self._q.get(timeout=0.05)
+                    except queue.Empty:
+                        item = None
+                    if item is not None:
+                        connected = self._take(item) and self._drain()
+                        if not connected:
+                            continue
                     now = time.monotonic()
-                    if data:
-                        w.write_chunk(now, data)
-                        self.dec.feed(data)
-                        total_bytes += len(data)
-                        last_data = now
-                    elif now - last_data >= c.stall_timeout:
-                        if total_bytes == 0 and self.gaps == 0:
+                    if now - self._last_data >= c.stall_timeout:
+                        self._stop_reader()
+                        if not self._drain():
+                            connected = False
+                            continue
+                        if time.monotonic() - self._last_data < c.stall_timeout:
+                            self._start_reader()      # data came in just now after all
+                            continue
+                        if self._bytes == 0 and self.gaps == 0:
                             raise DeviceError(f"{c.port}: the flock was configured but sends no data "
                                               f"({c.stall_timeout:g} s after STREAM)")
                         self._lost(now, "no data", f"no data for {c.stall_timeout:g} s")
@@ -232,7 +298,8 @@ class Recorder:
                 else:
                     connected = self._reconnect(end)
                     if connected:
-                        last_data = time.monotonic()
+                        self._last_data = time.monotonic()
+                        self._start_reader()
                     continue
                 w.sync_if_due()
                 self._poll_stdin(now)
@@ -249,15 +316,18 @@ class Recorder:
                 if now - last_status >= (c.status_interval if self._tty() else max(2.0, c.status_interval)):
                     self._show(t0)
                     last_status = now
+            self._stop_reader()
+            self._drain()
         except BaseException:
-            if total_bytes == 0:
+            self._stop_reader()
+            if self._bytes == 0:
                 w.abort()
             else:
                 w.close({"stopped": "error"})
             raise
         if self.dev is not None:
             self.dev.stop_stream()
-        summary = self.summary(reason, time.monotonic() - t0, total_bytes)
+        summary = self.summary(reason, time.monotonic() - t0, self._bytes)
         w.close(summary)
         self._say(self.format_summary(summary))
         return summary
