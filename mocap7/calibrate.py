@@ -275,7 +275,8 @@ def world_frame(cal_pos: np.ndarray, sites, up: np.ndarray) -> np.ndarray:
 
 CHAINS = ("leg", "arm", "spine")
 RATIO_PRIOR_SIGMA = 0.15      # actor/character ratios are near 1 unless the data says otherwise
-RATIO_SNAP = 0.05             # within 5 %: the character's own proportions (the sensors cannot tell finer)
+RATIO_SNAP = 0.12             # within 12 %: the character's own proportions (the sensors cannot tell finer:
+                              # field distortion far from the transmitter bends a T-pose by several cm)
 
 
 def chain_of_joints(skel, roles: dict) -> np.ndarray:
