@@ -390,13 +390,21 @@ def read_gltf(path: str) -> tuple[dict, list[bytes], str]:
             raise DataError(f"{path}: not a glTF file (neither GLB nor JSON: {e.__class__.__name__})") from None
     if not isinstance(tree, dict) or not isinstance(tree.get("asset"), dict):
         raise DataError(f"{path}: not a glTF file (no 'asset')")
+    for key in ("buffers", "bufferViews", "accessors", "nodes", "meshes", "skins", "animations", "scenes"):
+        if key in tree and not (isinstance(tree[key], list) and all(isinstance(x, dict) for x in tree[key])):
+            raise DataError(f"{path}: malformed glTF ('{key}' is not a list of objects)")
     ver = str(tree["asset"].get("version", ""))
     if not ver.startswith("2."):
         raise DataError(f"{path}: glTF version {ver or '?'} is not supported (expected 2.x)")
     buffers = []
     for i, b in enumerate(tree.get("buffers", [])):
-        n = int(b.get("byteLength", 0))
+        try:
+            n = int(b.get("byteLength", 0))
+        except (TypeError, ValueError):
+            raise DataError(f"{path}: buffer {i} has a bad byteLength") from None
         uri = b.get("uri")
+        if uri is not None and not isinstance(uri, str):
+            raise DataError(f"{path}: buffer {i} has a bad uri")
         if uri is None:
             if i != 0 or glb_bin is None:
                 raise DataError(f"{path}: buffer {i} has no data (no uri, no GLB BIN chunk)")

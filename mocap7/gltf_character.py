@@ -33,6 +33,7 @@ from an animation, skinned and rigid mesh vertices) for previews and tests.
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import os
 from dataclasses import dataclass, field
@@ -56,6 +57,19 @@ _SAFE_EXT = {"KHR_materials_emissive_strength", "KHR_materials_clearcoat", "KHR_
 _MIME = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".webp": "image/webp",
          ".ktx2": "image/ktx2"}
 _SCALE_TOL = 1e-3
+
+
+@contextlib.contextmanager
+def malformed_as_data_error(path: str):
+    """Structural surprises in a glTF's JSON (a list where an index should be,
+    a missing required key, an index out of range) become one DataError line.
+    Validation of the whole schema is the validator's job; this is the
+    boundary that keeps a traceback away from the user."""
+    try:
+        yield
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError) as e:
+        what = f"missing {e}" if isinstance(e, KeyError) else str(e).splitlines()[0][:120]
+        raise DataError(f"{path}: malformed glTF ({type(e).__name__}: {what})") from None
 
 
 # ---------------------------------------------------------------- evaluation
@@ -125,7 +139,8 @@ class GltfAsset:
     @classmethod
     def load(cls, path: str) -> "GltfAsset":
         tree, bufs, _ = read_gltf(path)
-        return cls(tree, bufs, path)
+        with malformed_as_data_error(path):
+            return cls(tree, bufs, path)
 
     def acc(self, i: int) -> np.ndarray:
         return accessor_array(self.tree, self.buffers, i)
@@ -473,7 +488,8 @@ def load_gltf_character(path: str, maps=None):
     joints (see the module docstring). Raises CharacterError for a file with
     no skin or no humanoid joints, DataError for a broken file."""
     tree, buffers, base = read_gltf(path)
-    skel, src = skeleton_from_gltf(tree, buffers, path, maps)
+    with malformed_as_data_error(path):
+        skel, src = skeleton_from_gltf(tree, buffers, path, maps)
     src.buffers, src.base_dir = buffers, base
     name = os.path.splitext(os.path.basename(path))[0]
     try:
@@ -653,6 +669,11 @@ def _skinned_to_root(tree: dict) -> None:
 
 def build_on_source(src: GltfSource, motion, character, name: str, replace_animations: bool = False):
     """(tree, blob) of the source file with `motion` as a new animation on its joints."""
+    with malformed_as_data_error(src.path):
+        return _build_on_source(src, motion, character, name, replace_animations)
+
+
+def _build_on_source(src: GltfSource, motion, character, name: str, replace_animations: bool):
     tree = copy.deepcopy(src.tree)
     if replace_animations:
         tree.pop("animations", None)

@@ -198,6 +198,12 @@ def motion_scene(motion, frames: np.ndarray, feet=None) -> Scene:
 
 
 def gltf_scene(path: str, frames_spec, panels, animation=None) -> Scene:
+    from .gltf_character import malformed_as_data_error
+    with malformed_as_data_error(path):
+        return _gltf_scene(path, frames_spec, panels, animation)
+
+
+def _gltf_scene(path: str, frames_spec, panels, animation=None) -> Scene:
     from .gltf_character import GltfAsset
     asset = GltfAsset.load(path)
     anim = asset.animation_index(animation)

@@ -278,3 +278,55 @@ def test_a_pose_bind_gets_a_t_pose(tmp_path):
     for side, sign in (("left", 1), ("right", -1)):
         arm = P[r[f"{side}_hand"]] - P[r[f"{side}_upper_arm"]]
         np.testing.assert_allclose(arm / np.linalg.norm(arm), [sign, 0, 0], atol=0.02)
+
+
+def _mutations(tree, rng, n):
+    """Seeded structural damage: delete a key, or put an int / string / -1 /
+    huge number / empty list where something else was."""
+    for _ in range(n):
+        t = copy.deepcopy(tree)
+        obj, path = t, []
+        for _ in range(rng.integers(1, 6)):
+            if isinstance(obj, dict) and obj:
+                k = list(obj)[rng.integers(len(obj))]
+            elif isinstance(obj, list) and obj:
+                k = int(rng.integers(len(obj)))
+            else:
+                break
+            path.append(k)
+            if rng.random() < 0.25 or not isinstance(obj[k], (dict, list)):
+                break
+            obj = obj[k]
+        if not path:
+            continue
+        parent = t
+        for k in path[:-1]:
+            parent = parent[k]
+        kind = int(rng.integers(6))
+        if kind == 0:
+            del parent[path[-1]]
+        else:
+            parent[path[-1]] = [7, "x", -1, 10 ** 9, []][kind - 1]
+        yield t
+
+
+def test_damaged_gltf_json_gives_one_line_errors(own_glb, tmp_path):
+    """Whatever is wrong in the JSON, loading, writing and previewing raise a
+    Mocap7Error (one line), never a traceback."""
+    from mocap7.errors import Mocap7Error
+    from mocap7.preview import preview
+    tree, bufs, _ = read_gltf(str(own_glb))
+    rng = np.random.default_rng(11)
+    p = tmp_path / "d.glb"
+    for t in _mutations(tree, rng, 50):
+        p.write_bytes(glb_bytes(t, bufs[0]) if isinstance(t.get("buffers"), list) else
+                      glb_bytes({**t, "buffers": [{"byteLength": len(bufs[0])}]}, bufs[0]))
+        for step in ("load", "preview"):
+            try:
+                if step == "load":
+                    ch = load_gltf_character(str(p))
+                    write_gltf(str(tmp_path / "o.glb"), ch.tpose_motion(2), ch)
+                else:
+                    preview(str(p), str(tmp_path / "o.png"), frames="0:2", size="64x64")
+            except Mocap7Error as e:
+                assert "\n" not in str(e)
