@@ -45,7 +45,8 @@ _CHANGE_LEN.update({0x32: 1, 0x24: 14, 0x0F: 10})
 
 def load_source(path: str) -> tuple[bytes, int]:
     """Raw bytes and bird count of a take: an .m7 log or a raw .fob capture."""
-    from . import m7log
+    from . import fileio, m7log
+    fileio.check_input_path(path, "take")
     with open(path, "rb") as f:
         head = f.read(len(m7log.MAGIC))
     if head == m7log.MAGIC:
