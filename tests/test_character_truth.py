@@ -137,3 +137,75 @@ def test_capture_settings_name_the_same_bones(shared):
                  "right_hand": "right_hand", "left_foot": "left_foot", "right_foot": "right_foot"}
     for site, mount in meta["mounts"].items():
         assert s.names[ch.roles[site_role[site]]] == mount["bone"]
+
+
+def _robot_skeleton(path):
+    """RobotExpressive's skin joints as a Skeleton (frames world-aligned in
+    the bind pose, metres), read with pygltflib independently of mocap7's
+    glTF loader."""
+    pygltflib = pytest.importorskip("pygltflib")
+    g = pygltflib.GLTF2().load(str(path))
+    n = len(g.nodes)
+    parent = {c: i for i, nd in enumerate(g.nodes) for c in (nd.children or [])}
+
+    def local(i):
+        nd = g.nodes[i]
+        M = np.eye(4)
+        if nd.matrix:
+            return np.array(nd.matrix, float).reshape(4, 4).T
+        t = nd.translation or [0, 0, 0]
+        r = nd.rotation or [0, 0, 0, 1]
+        s = nd.scale or [1, 1, 1]
+        M[:3, :3] = Q.to_matrix(Q.from_xyzw(np.array(r, float))) * np.array(s, float)
+        M[:3, 3] = t
+        return M
+
+    world = {}
+
+    def W(i):
+        if i not in world:
+            world[i] = (W(parent[i]) if i in parent else np.eye(4)) @ local(i)
+        return world[i]
+
+    joints = list(g.skins[0].joints)
+    # parents first: sort by depth
+    depth = {}
+    for i in joints:
+        d, k = 0, i
+        while k in parent:
+            k = parent[k]
+            d += 1
+        depth[i] = d
+    order = sorted(joints, key=lambda i: (depth[i], i))
+    jset = set(joints)
+    names, parents, offsets = [], [], []
+    for i in order:
+        k = parent.get(i)
+        while k is not None and k not in jset:
+            k = parent.get(k)
+        names.append(g.nodes[i].name)
+        parents.append(-1 if k is None else order.index(k))
+        offsets.append(W(i)[:3, 3] - (W(k)[:3, 3] if k is not None else 0))
+    del n
+    from mocap7.skeleton import Skeleton
+    return Skeleton(names, np.array(parents), np.array(offsets), units_m=1.0)
+
+
+def test_robot_expressive_roles_and_tpose(shared):
+    path = shared("data", "characters", "RobotExpressive.glb")
+    skel = _robot_skeleton(path)
+    ch = character_from_skeleton(skel, source=str(path))
+    r = {k: skel.names[j] for k, j in ch.roles.items()}
+    assert r["left_forearm"] == "LowerArmL" and r["right_upper_arm"] == "UpperArmR"
+    assert r["left_upper_leg"] == "UpperLegL" and r["left_lower_leg"] == "LowerLegL"
+    assert r["left_foot"] == "FootL" and r["right_foot"] == "FootR"       # under the root bone
+    assert skel.parents[ch.roles["left_hand"]] == ch.roles["left_forearm"]  # a palm, not HandL
+    assert r["chest"] in ("Torso", "Torso_1") and r["spine"] == "Abdomen" and r["head"] == "Head"
+    g, p = ch.tpose_fk()
+    R = ch.roles
+    for side, sx in (("left", 1), ("right", -1)):
+        arm = p[R[side + "_hand"]] - p[R[side + "_upper_arm"]]
+        assert sx * arm[0] > 0.99 * np.linalg.norm(arm)            # straight out to the side
+        leg = p[R[side + "_lower_leg"]] - p[R[side + "_upper_leg"]]
+        assert -leg[1] > 0.999 * np.linalg.norm(leg)                # straight down
+    assert p[R["head"], 1] > p[R["chest"], 1] > p[R["hips"], 1]
