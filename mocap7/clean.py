@@ -157,7 +157,7 @@ def repair_hemisphere(pos: np.ndarray, valid: np.ndarray, sites, report: dict) -
     for name, refs, reach in order:
         if name not in idx:
             continue
-        refs = [idx[r] for r in refs if r in idx and idx[r] in resolved]
+        refs = [idx[r] for r in refs if r in idx and idx[r] in resolved and np.any(valid[:, idx[r]])]
         if not refs:
             continue
         k = idx[name]

@@ -145,7 +145,7 @@ def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None =
     if opts.from_s is not None:
         a = int(round(opts.from_s * cs.rate_hz))
     if opts.to_s is not None:
-        b = int(round(opts.to_s * cs.rate_hz))
+        b = int(round(opts.to_s * cs.rate_hz)) + 1      # --to is inclusive
     if a >= F:
         raise UsageError(f"--from {opts.from_s} is past the end of the take ({F / cs.rate_hz:.2f} s)")
     if b <= a:

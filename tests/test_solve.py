@@ -1,0 +1,248 @@
+"""The solve: end to end on shipped fixtures and simulated takes, and its bad inputs."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mocap7 import bvh, m7log
+from mocap7 import quat as Q
+from mocap7.character import character_from_skeleton, default_character
+from mocap7.errors import CalibrationError, CharacterError, DataError, UsageError
+from mocap7.evaluate import evaluate
+from mocap7.simulate import simulate
+from mocap7.skeleton import Motion, fk_motion
+from mocap7.solve import SolveOptions, solve_streams, solve_take
+
+from conftest import FIXTURES, ROOT
+
+MOCAP7 = os.path.join(ROOT, ".venv", "bin", "mocap7")
+TRUTH = str(FIXTURES / "walk_normal.truth.bvh")
+TAKE = str(FIXTURES / "walk_normal.m7")
+
+
+@pytest.fixture(scope="module")
+def clip():
+    m = bvh.load(TRUTH)
+    # the clip part of the fixture truth (after its own hold and blend) is a real walk
+    return Motion(m.skeleton, m.rotations[90:], m.translations[90:], m.frame_time)
+
+
+@pytest.fixture(scope="module")
+def clean_take(clip, tmp_path_factory):
+    sim = simulate(clip, noise="clean", seed=3)
+    p = str(tmp_path_factory.mktemp("sim") / "clean.m7")
+    m7log.write_synthetic(p, sim.header, sim.data, sim.rate_hz, sim.markers)
+    return p, sim
+
+
+def run(*args, input=None):
+    return subprocess.run([MOCAP7, *args], capture_output=True, input=input, timeout=120)
+
+
+def test_fk_puts_hands_and_feet_on_their_targets(clip, clean_take):
+    """Solve -> FK: wrists and ankles on their sensors' joint targets (sensor minus mount) within 1 mm."""
+    path, sim = clean_take
+    ch = character_from_skeleton(clip.skeleton, motion=clip)
+    r = solve_streams(m7log.read_streams(path), ch, SolveOptions(foot_lock=False, smooth_hz=None))
+    cal = r.calibration
+    wpos, wquat = r.world_sensors
+    _, P = fk_motion(r.motion)
+    P = P * clip.skeleton.units_m
+    for site in ("left_hand", "right_hand", "left_foot", "right_foot"):
+        k = cal.sites.index(site)
+        g = Q.mul(wquat[:, k], Q.conj(cal.mount_rot[k]))
+        target = wpos[:, k] - Q.rotate(g, np.broadcast_to(cal.mount_off[k], g.shape[:-1] + (3,)))
+        j = ch.roles[site]
+        side, limb = site.split("_")
+        base = ch.roles[f"{side}_upper_arm" if limb == "hand" else f"{side}_upper_leg"]
+        mid = ch.roles[f"{side}_forearm" if limb == "hand" else f"{side}_lower_leg"]
+        _, PT = ch.tpose_fk()
+        full = (np.linalg.norm(PT[mid] - PT[base]) + np.linalg.norm(PT[j] - PT[mid])) * clip.skeleton.units_m
+        # a target within reach (short of the soft zone near full stretch) is met exactly
+        inside = np.linalg.norm(target - P[:, base], axis=-1) < full - 2 * SolveOptions().soft_reach_m
+        assert inside.sum() > 10, site
+        err = np.linalg.norm(P[:, j] - target, axis=-1)
+        assert err[inside].max() < 0.001, site
+        # at and past full stretch it stops short by no more than the soft zone
+        assert err.max() < 0.02, site
+
+
+def test_clean_simulated_walk_is_accurate(clip, clean_take):
+    path, sim = clean_take
+    ch = character_from_skeleton(clip.skeleton, motion=clip)
+    r = solve_streams(m7log.read_streams(path), ch, SolveOptions())
+    e = evaluate(r.motion, sim.truth)
+    assert e["lag_frames"] == 0
+    assert e["frames_solved"] == e["frames_truth"] == sim.frames     # frame i is sample i
+    assert e["mpjpe_cm"] < 2.0
+    assert e["knee_cm"] < 3.0
+
+
+def test_fixture_regression_against_stored_truth():
+    """The shipped capture (independent generator) solved on its truth skeleton stays accurate."""
+    truth = bvh.load(TRUTH)
+    ch = character_from_skeleton(truth.skeleton, motion=truth)
+    r = solve_streams(m7log.read_streams(TAKE), ch, SolveOptions())
+    e = evaluate(r.motion, truth)
+    assert e["mpjpe_cm"] < 2.2
+    assert e["knee_cm"] < 3.8
+    assert e["elbow_cm"] < 3.5
+    assert e["foot_skate_cm_s"] < 2.0
+    assert e["lag_frames"] == 0
+
+
+def test_report_counts_every_stage(tmp_path):
+    out = tmp_path / "w.bvh"
+    rep = tmp_path / "r.json"
+    s = solve_take(TAKE, str(out), None, SolveOptions(), report_path=str(rep))
+    d = json.loads(rep.read_text())
+    for k in ("hemisphere_flips", "spikes", "filled_records", "gaps", "long_gaps", "saturated"):
+        assert k in d["clean"]
+    assert set(d["calibration"]) >= {"window_s", "mounts", "actor", "ratios", "world_from_transmitter_wxyz"}
+    assert set(d["ik"]["unreachable_fraction"]) == {"left_arm", "right_arm", "left_leg", "right_leg"}
+    assert "left_foot_contact_fraction" in d["ik"]
+    assert set(d["timings_s"]) >= {"read_decode", "clean", "calibrate", "ik", "write"}
+    assert s["frames"] == 229
+
+
+def test_default_character_bvh_output(tmp_path):
+    out = tmp_path / "d.bvh"
+    solve_take(TAKE, str(out), None, SolveOptions())
+    m = bvh.load(str(out))
+    ch = default_character()
+    assert m.skeleton.names == ch.skeleton.names
+    assert m.frames == 229
+    assert abs(m.frame_time - 1 / m7log.read_streams(TAKE).rate_hz) < 1e-9
+    text = out.read_text()
+    assert "Frame Time: 0.0333333" in text
+    assert "ROOT Hips" in text and "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation" in text
+    # feet on the floor: the lowest ankle near the character's own ankle height
+    _, P = fk_motion(m)
+    ank = P[:, [ch.roles["left_foot"], ch.roles["right_foot"]], 1] * m.skeleton.units_m
+    _, PT = ch.tpose_fk()
+    h = PT[ch.roles["left_foot"], 1] * ch.skeleton.units_m
+    assert abs(np.percentile(ank, 5) - h) < 0.04
+
+
+def test_cut_and_resample(tmp_path):
+    out = tmp_path / "c.bvh"
+    s = solve_take(TAKE, str(out), None, SolveOptions(from_s=1.0, to_s=3.0, fps=60))
+    m = bvh.load(str(out))
+    assert m.frames == s["frames"] == 121
+    assert abs(m.frame_time - 1 / 60) < 1e-9
+
+
+def test_six_sensors_when_the_chest_is_dead(clip, clean_take, tmp_path):
+    path, sim = clean_take
+    s = m7log.read_streams(path)
+    s.valid[:, 1] = False
+    s.pos[:, 1] = np.nan
+    ch = character_from_skeleton(clip.skeleton, motion=clip)
+    r = solve_streams(s, ch, SolveOptions())
+    assert any("six-sensor" in w for w in r.report["warnings"])
+    e = evaluate(r.motion, sim.truth)
+    assert e["mpjpe_cm"] < 4.0
+
+
+def test_calibration_given_as_seconds_and_marker(clean_take):
+    path, sim = clean_take
+    s = m7log.read_streams(path)
+    ch = default_character()
+    r = solve_streams(s, ch, SolveOptions(calibration="0-2"))
+    assert r.report["calibration"]["window_source"] == "given"
+    r = solve_streams(s, ch, SolveOptions(calibration="marker"))
+    assert r.report["calibration"]["window_source"] == "marker"
+
+
+# ------------------------------------------------------------------ bad input
+
+def test_no_calibration_pose(clean_take):
+    path, sim = clean_take
+    s = m7log.read_streams(path)
+    s2 = s.slice(120, s.frames)          # the walk only: no T-pose in it
+    s2.markers = []
+    with pytest.raises(CalibrationError, match="no calibration pose found.*--calibration"):
+        solve_streams(s2, default_character(), SolveOptions())
+
+
+def test_too_few_birds(clean_take):
+    path, _ = clean_take
+    s = m7log.read_streams(path)
+    s4 = type(s)(s.t, s.pos[:, :4], s.quat[:, :4], s.valid[:, :4], s.sites[:4], s.rate_hz)
+    with pytest.raises(DataError, match="no right_hand sensor"):
+        solve_streams(s4, default_character(), SolveOptions())
+
+
+def test_empty_take(clean_take):
+    path, _ = clean_take
+    s = m7log.read_streams(path).slice(0, 1)
+    with pytest.raises(DataError, match="empty"):
+        solve_streams(s, default_character(), SolveOptions())
+
+
+def test_from_after_end_and_to_before_from(clean_take):
+    path, _ = clean_take
+    s = m7log.read_streams(path)
+    with pytest.raises(UsageError, match="past the end"):
+        solve_streams(s, default_character(), SolveOptions(from_s=1e4))
+
+
+@pytest.mark.parametrize("args, msg", [
+    (["--character", "{bad}"], "not a"),
+    (["--from", "3", "--to", "2"], "--to must be after --from"),
+    (["--fps", "0"], "0"),
+    (["--smooth", "-1"], "cutoff"),
+    (["--calibration", "nonsense"], "--calibration"),
+])
+def test_cli_bad_options_leave_no_output(tmp_path, args, msg):
+    out = tmp_path / "o.bvh"
+    if "{bad}" in args:
+        bad = tmp_path / "not_a_character.txt"
+        bad.write_text("hello\n")
+        args = [a.replace("{bad}", str(bad)) for a in args]
+    r = run("solve", TAKE, "-o", str(out), *args)
+    err = r.stderr.decode()
+    assert r.returncode != 0
+    assert "Traceback" not in err
+    assert msg in err
+    assert not out.exists()
+    assert not any(p.name.startswith(".o.bvh") for p in tmp_path.iterdir())
+
+
+def test_cli_character_that_is_not_a_humanoid(tmp_path):
+    chain = tmp_path / "snake.bvh"
+    chain.write_text("HIERARCHY\nROOT a\n{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n"
+                     " JOINT b\n {\n  OFFSET 0 10 0\n  CHANNELS 3 Zrotation Xrotation Yrotation\n  End Site\n  {\n   OFFSET 0 10 0\n  }\n }\n}\n"
+                     "MOTION\nFrames: 1\nFrame Time: 0.0333333\n0 0 0 0 0 0 0 0 0\n")
+    out = tmp_path / "o.bvh"
+    r = run("solve", TAKE, "-o", str(out), "--character", str(chain))
+    assert r.returncode == 4
+    assert "role" in r.stderr.decode()
+    assert not out.exists()
+
+
+def test_cli_stdin_to_stdout():
+    with open(TAKE, "rb") as f:
+        r = run("solve", "-", "-o", "-", input=f.read())
+    assert r.returncode == 0, r.stderr.decode()
+    m = bvh.parse(r.stdout.decode())
+    assert m.frames == 229
+    assert r.stderr.decode() == ""        # no chatter mixed into a pipeline's stderr? (messages only)
+
+
+def test_cli_json_summary(tmp_path):
+    r = run("solve", TAKE, "-o", str(tmp_path / "x.bvh"), "--json")
+    assert r.returncode == 0
+    d = json.loads(r.stdout)
+    assert set(d) >= {"take", "output", "format", "frames", "fps", "duration_s", "calibration_window_s", "warnings", "report"}
+
+
+def test_output_replaced_atomically_on_failure(tmp_path):
+    out = tmp_path / "keep.bvh"
+    out.write_text("old contents\n")
+    r = run("solve", TAKE, "-o", str(out), "--calibration", "100-200")
+    assert r.returncode != 0
+    assert out.read_text() == "old contents\n"
