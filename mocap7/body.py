@@ -244,6 +244,10 @@ def make_body(character) -> Body:
 
 def _human(character, P, roles, b: _Builder) -> Body:
     skel = character.skeleton
+    try:       # the floor the solver stands the character on (mocap7.character.Character)
+        floor = float(character.floor_y) * float(skel.units_m)
+    except (AttributeError, KeyError, TypeError, ValueError):
+        floor = None
     R = roles
     X, Y, Z = np.eye(3)
     hips, neck, head = R["hips"], R["neck"], R["head"]
@@ -378,6 +382,8 @@ def _human(character, P, roles, b: _Builder) -> Body:
         sole = P[ft, 1] - 0.08 * k
         if to is not None:
             sole = min(sole, P[to, 1] - 0.02 * k)
+        if floor is not None:          # the character's own floor, if it is plausible
+            sole = float(np.clip(floor, P[ft, 1] - 0.12 * k, P[ft, 1] - 0.05 * k))
         ank = P[ft]
         heel = np.array([ank[0], sole + 0.04 * k, ank[2]]) - 0.06 * k * fwd
         mid = np.array([ank[0], sole + 0.045 * k, ank[2]]) + 0.02 * k * fwd
@@ -395,6 +401,7 @@ def _human(character, P, roles, b: _Builder) -> Body:
                       [(-1.0, {ft: 1.0}), (lens[2] - 0.02 * k, {ft: 1.0}), (lens[2] + 0.02 * k, {toe_j: 1.0}),
                        (lens[3] + 1.0, {toe_j: 1.0})], Y, step, flat=1.0)
         # an ankle block joining shin and foot
-        _ellipsoid(b, ank + np.array([0, -0.035 * k, 0]) - 0.005 * k * fwd, Y, 0.05 * k, 0.042 * k, 0.045 * k,
-                   X, {ft: 0.8, ll: 0.2}, 16, 8)
+        blk = ank + np.array([0, -0.03 * k, 0]) - 0.005 * k * fwd
+        ry = float(np.clip(blk[1] - sole - 0.004 * k, 0.02 * k, 0.05 * k))   # not through the sole
+        _ellipsoid(b, blk, Y, ry, 0.042 * k, 0.045 * k, X, {ft: 0.8, ll: 0.2}, 16, 8)
     return b.build()

@@ -507,7 +507,67 @@ def load_gltf_character(path: str, maps=None):
                 raise
             raise CharacterError(f"{path}: {e}") from None
     ch.gltf = src
+    info = getattr(ch, "info", None)
+    if isinstance(info, dict):
+        with malformed_as_data_error(path):
+            ah = sole_heights(src, ch.skeleton, ch.roles)
+        if ah:
+            # the floor is where the model's soles are (Character.floor_y reads it)
+            info["profile"] = {**(info.get("profile") or {}), "ankle_height": ah}
+            info["ankle_height"] = "from the mesh under each foot"
     return ch
+
+
+def sole_heights(src: GltfSource, skel: Skeleton, roles: dict) -> dict[str, float]:
+    """Per side, the height of the foot joint above the lowest vertex that
+    moves with the foot (skinned mostly to it or below it, or a rigid mesh
+    under it), in the bind pose, metres. {} when no mesh follows the feet."""
+    tree = src.tree
+    par = _parents(tree)
+    order = _topo(par)
+    W0 = bind_world(tree, src.buffers, par, order)
+    node_of = {int(n): j for j, n in enumerate(src.nodes)}
+    out = {}
+    for side in ("left", "right"):
+        f = roles.get(f"{side}_foot")
+        if f is None:
+            continue
+        below = {f} | {j for j in range(skel.n) if f in skel.chain(j)}
+        lows = []
+        for i, node in enumerate(tree.get("nodes", [])):
+            if "mesh" not in node:
+                continue
+            prims = tree["meshes"][node["mesh"]].get("primitives", [])
+            if "skin" in node:
+                sk = tree["skins"][node["skin"]]
+                jn = [node_of.get(int(n), -1) for n in sk["joints"]]
+                M = W0[i]   # bind: joint world x IBM = the mesh node's frame
+                for pr in prims:
+                    at = pr.get("attributes", {})
+                    if not {"POSITION", "JOINTS_0", "WEIGHTS_0"} <= set(at):
+                        continue
+                    P = accessor_array(tree, src.buffers, at["POSITION"])
+                    jj = accessor_array(tree, src.buffers, at["JOINTS_0"]).astype(int)
+                    ww = accessor_array(tree, src.buffers, at["WEIGHTS_0"])
+                    top = jj[np.arange(len(jj)), np.argmax(ww, axis=1)]
+                    sel = np.isin(np.array(jn)[np.clip(top, 0, len(jn) - 1)], list(below))
+                    if sel.any():
+                        lows.append(float((P[sel] @ M[:3, :3].T + M[:3, 3])[:, 1].min()))
+            else:
+                a = par[i]
+                while a >= 0 and a not in node_of:
+                    a = par[a]
+                if a < 0 or node_of[a] not in below:
+                    continue
+                for pr in prims:
+                    if "POSITION" in pr.get("attributes", {}):
+                        P = accessor_array(tree, src.buffers, pr["attributes"]["POSITION"])
+                        lows.append(float((P @ W0[i][:3, :3].T + W0[i][:3, 3])[:, 1].min()))
+        if lows:
+            h = float(src.P0[f, 1] - min(lows))
+            if h > 0:
+                out[side] = round(h, 5)
+    return out
 
 
 # ---------------------------------------------------------------- writing onto it

@@ -448,3 +448,13 @@ def test_three_bvhloader_matches_fk(tmp_path):
     ref = world_positions_fk(m)[frames] / skel.units_m      # BVH units (cm)
     err = max(np.abs(np.array(out["positions"][n]) - ref[:, j]).max() for j, n in enumerate(skel.names))
     assert err * skel.units_m < 1e-3, f"{err * skel.units_m * 1000:.3f} mm"
+
+
+def test_body_soles_stand_on_the_characters_floor():
+    ch = default_character()
+    if not hasattr(ch, "floor_y"):
+        pytest.skip("mocap7.character not available")
+    b = make_body(ch)
+    floor = ch.floor_y * ch.skeleton.units_m
+    low = b.positions[:, 1].min()
+    assert floor <= low < floor + 0.01, f"soles at {low:.3f} m, floor at {floor:.3f} m"

@@ -330,3 +330,14 @@ def test_damaged_gltf_json_gives_one_line_errors(own_glb, tmp_path):
                     preview(str(p), str(tmp_path / "o.png"), frames="0:2", size="64x64")
             except Mocap7Error as e:
                 assert "\n" not in str(e)
+
+
+@pytest.mark.shared
+def test_robot_floor_is_under_its_soles(robot):
+    """RobotExpressive's foot joints sit 4.5 cm above the bottom of its foot
+    meshes: the character's floor is the soles, not the joints."""
+    ch = load_gltf_character(robot)
+    ah = ch.info["profile"]["ankle_height"]
+    assert 0.03 < ah["left"] < 0.06 and abs(ah["left"] - ah["right"]) < 1e-3
+    _, P = ch.tpose_fk()
+    assert ch.floor_y < P[ch.roles["left_foot"], 1] - 0.03
