@@ -637,3 +637,32 @@ def test_snap_axis_only_looks_across_the_bone():
     # 10 degrees across the bone is kept as is
     a = np.array([0.0, -np.cos(np.radians(10)), np.sin(np.radians(10))])
     assert np.allclose(snap_axis(a, bone), a)
+
+
+def test_bvh_of_the_default_rig_gets_the_default_tpose_whatever_it_shows(tmp_path):
+    """A solve's output on the default character, loaded back as a character,
+    gets the default's own T-pose (shipped profile), not one read off its
+    (here: feet tilted, elbows bent) motion."""
+    d = default_character()
+    F = 60
+    rot = np.broadcast_to(d.tpose, (F, d.skeleton.n, 4)).copy()
+    t = np.linspace(0, 1, F)
+    for side in ("left", "right"):
+        rot[:, d.roles[side + "_foot"]] = Q.from_axis_angle(np.array([1.0, 0, 0]), np.radians(15) * t)
+        rot[:, d.roles[side + "_forearm"]] = Q.from_axis_angle(np.array([0, 1.0, 0]), np.radians(70) * t)
+    tr = np.broadcast_to(d.skeleton.offsets, (F, d.skeleton.n, 3)).copy()
+    path = _write_bvh(tmp_path, d.skeleton, Motion(d.skeleton, rot, tr, 1 / 30))
+    ch = load_character(path)
+    assert ch.info["source"] == "rig profile default"
+    assert np.abs(ch.tpose - Q.IDENTITY).max() < 1e-6
+    assert ch.floor_y == pytest.approx(0.0, abs=1e-6)
+
+
+def test_shipped_profiles_are_reproducible(tmp_path, shared):
+    from mocap7.character_tpose import main
+    clips = shared("data", "bandai-namco-1")
+    out = tmp_path / "p.json"
+    assert main([str(out), f"bandai-namco-1={clips}/*.bvh"]) == 0
+    from importlib import resources
+    shipped = json.loads(resources.files("mocap7").joinpath("data/rig_profiles.json").read_text())
+    assert json.loads(out.read_text()) == shipped
