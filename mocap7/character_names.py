@@ -405,10 +405,9 @@ def _best_child(skel: Skeleton, j: int, keys: list[str], used: set[int]) -> int 
     kids = [c for c in skel.children(j) if c not in used]
     if not kids:
         return None
-    pos = _rest_positions(skel)
-    d = skel.offsets[kids[0]] if len(kids) == 1 else None
     if len(kids) == 1:
         return kids[0]
+    pos = _rest_positions(skel)
     bone = pos[j] - pos[skel.parents[j]] if skel.parents[j] >= 0 else np.array([0.0, 1.0, 0.0])
     best, score = None, -np.inf
     for c in kids:
@@ -425,5 +424,4 @@ def _best_child(skel: Skeleton, j: int, keys: list[str], used: set[int]) -> int 
         s = align + 0.01 * len(sub)
         if s > score:
             best, score = c, s
-    del d
     return best

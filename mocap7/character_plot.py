@@ -1,8 +1,6 @@
 """A picture of a character's T-pose (front and side views), headless."""
 from __future__ import annotations
 
-import numpy as np
-
 from .errors import OutputError
 
 

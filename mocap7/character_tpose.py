@@ -50,7 +50,7 @@ from importlib import resources
 import numpy as np
 
 from . import quat as Q
-from .character_names import ROLES, normalize_name, path_between, common_prefix
+from .character_names import common_prefix, normalize_name, path_between
 from .errors import CharacterError
 from .skeleton import Skeleton, fk
 

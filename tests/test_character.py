@@ -223,7 +223,8 @@ def test_default_character_is_a_175cm_tpose_at_identity():
     assert set(c.roles) == set(ROLES)
     assert np.allclose(c.tpose, Q.IDENTITY)
     assert c.height_m == pytest.approx(1.75, abs=0.005)
-    assert 0.95 < c.arm_span_m / c.height_m * 1.0 + 0.2 < 1.15  # wrists: span minus two hands
+    fingertips = c.arm_span_m + 2 * 0.18          # wrist to wrist plus the two hands (end sites)
+    assert 0.98 < fingertips / c.height_m < 1.06   # arm span ~ stature
     assert c.leg_length_m == pytest.approx(0.53 * 1.75, abs=0.02)
     g, p = c.tpose_fk()
     r = c.roles
@@ -375,11 +376,7 @@ def test_not_a_humanoid():
     # head and hips but no arms
     skel2 = build([("Hips", None, [0, 90, 0]), ("Spine", "Hips", [0, 100, 0]), ("Head", "Spine", [0, 150, 0])])
     with pytest.raises(CharacterError, match="not a humanoid"):
-        load_character_from_skel(skel2)
-
-
-def load_character_from_skel(skel):
-    return character_from_skeleton(skel)
+        character_from_skeleton(skel2)
 
 
 def test_load_character_bad_files(tmp_path):
@@ -529,7 +526,7 @@ def test_wrong_twist_would_flip_the_knee():
     T = tpose_rotations(tsk, roles, motion=clip)
     prof = learn_profile(tsk, roles, clip.rotations, clip.translations)
     for side in ("left", "right"):
-        ll, ul = roles[side + "_lower_leg"], roles[side + "_upper_leg"]
+        ll = roles[side + "_lower_leg"]
         bent = T.copy()
         bent[ll] = Q.mul(Q.from_axis_angle(np.asarray(prof["knee_axis"][side]), np.radians(45)), T[ll])
         _, p = fk(tsk, bent[None], tsk.offsets[None])
@@ -542,7 +539,6 @@ def test_wrong_twist_would_flip_the_knee():
         _, p = fk(tsk, bent[None], tsk.offsets[None])
         hand = roles[side + "_hand"]
         assert p[0, hand, 2] > p0[0, hand, 2] + 10        # forward
-        del ul
 
 
 @pytest.mark.parametrize("conv", ["mixamo", "unreal", "robot", "cmu", "rigify"])

@@ -145,7 +145,6 @@ def _robot_skeleton(path):
     glTF loader."""
     pygltflib = pytest.importorskip("pygltflib")
     g = pygltflib.GLTF2().load(str(path))
-    n = len(g.nodes)
     parent = {c: i for i, nd in enumerate(g.nodes) for c in (nd.children or [])}
 
     def local(i):
@@ -186,7 +185,6 @@ def _robot_skeleton(path):
         names.append(g.nodes[i].name)
         parents.append(-1 if k is None else order.index(k))
         offsets.append(W(i)[:3, 3] - (W(k)[:3, 3] if k is not None else 0))
-    del n
     from mocap7.skeleton import Skeleton
     return Skeleton(names, np.array(parents), np.array(offsets), units_m=1.0)
 
