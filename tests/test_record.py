@@ -234,26 +234,26 @@ def test_not_a_serial_port(tmp_path):
 
 
 def test_permission_denied(emu, tmp_path):
+    import shutil
     e = emu()
     os.chmod(e.path, 0o600)
     if os.geteuid() != 0:
         os.chmod(e.path, 0)
-        rc, _, err = record("--port", e.path, "-o", "-")
+        pre = []
+    elif shutil.which("unshare") and subprocess.run(["unshare", "-U", "true"],
+                                                     capture_output=True).returncode == 0:
+        pre = ["unshare", "-U"]        # root: a user namespace where mode bits apply
     else:
-        # root opens any device: record as 'nobody' instead (skip if it cannot run the venv)
-        def drop():
-            os.setgid(65534)
-            os.setuid(65534)
-        try:
-            probe = subprocess.run(CLI + ["--version"], capture_output=True, preexec_fn=drop)
-        except OSError:                    # the interpreter itself is not readable by nobody
-            probe = None
-        if probe is None or probe.returncode != 0:
-            pytest.skip("cannot run mocap7 as an unprivileged user here")
-        p = subprocess.run(CLI + ["record", "--port", e.path, "-o", "-"], capture_output=True,
-                           preexec_fn=drop, stdin=subprocess.DEVNULL, timeout=60)
-        rc, out, err = p.returncode, p.stdout, p.stderr.decode()
-        assert out == b""                  # no half log on stdout either
+        pre = None
+    probe = None if pre is None else subprocess.run(
+        pre + [sys.executable, "-c", f"import os; os.close(os.open({e.path!r}, os.O_RDWR))"],
+        capture_output=True)
+    if probe is None or probe.returncode == 0:
+        pytest.skip("running as root and the device stays open to us: permissions are not enforced")
+    p = subprocess.run(pre + CLI + ["record", "--port", e.path, "-o", "-", "--duration", "1"],
+                       capture_output=True, stdin=subprocess.DEVNULL, timeout=60)
+    rc, out, err = p.returncode, p.stdout, p.stderr.decode()
+    assert out == b""                      # no half log on stdout either
     one_line_error(rc, err, 3, "permission denied")
 
 
