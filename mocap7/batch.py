@@ -94,11 +94,13 @@ def run_batch(jobs: list[BatchJob], workers: int = 1, scheduler: str | None = No
         except (OSError, TimeoutError) as e:
             raise UsageError(f"cannot reach the Dask scheduler at {scheduler} ({e})") from None
         try:
-            futs = client.map(run_one, jobs, pure=False)
+            # the workers have their own working directory: send absolute paths, report the given ones
+            futs = client.map(run_one, [_absolute(j) for j in jobs], pure=False)
             index = {f.key: i for i, f in enumerate(futs)}
             from dask.distributed import as_completed as das_completed
             for f in das_completed(futs):
                 r = f.result()
+                r.update(take=jobs[index[f.key]].take, output=jobs[index[f.key]].output)
                 results[index[f.key]] = r
                 if on_done:
                     on_done(r)
@@ -119,6 +121,16 @@ def run_batch(jobs: list[BatchJob], workers: int = 1, scheduler: str | None = No
             if on_done:
                 on_done(r)
     return results  # type: ignore[return-value]
+
+
+def _absolute(j: BatchJob) -> BatchJob:
+    """The job with its file paths made absolute (for workers elsewhere on a shared file system)."""
+    from dataclasses import replace
+
+    def ab(p):
+        return p if p in (None, "-", "default") else os.path.abspath(p)
+    return replace(j, take=ab(j.take), output=ab(j.output), report=ab(j.report), map_file=ab(j.map_file),
+                   character=ab(j.character) if j.character and os.path.exists(j.character) else j.character)
 
 
 def summary(results: list[dict]) -> dict:
