@@ -56,10 +56,10 @@ _CENTRE = {
 # Sided parts: base words (normalised), best first.
 _SIDED = {
     "shoulder": ["shoulder", "clavicle", "collar", "collarbone", "clav"],
-    "upper_arm": ["arm", "upperarm", "uparm", "humerus", "armupper"],
-    "forearm": ["forearm", "lowerarm", "elbow", "loarm", "armlower"],
+    "upper_arm": ["arm", "upperarm", "uparm", "humerus", "armupper", "shldrbend", "shldr"],
+    "forearm": ["forearm", "lowerarm", "elbow", "loarm", "armlower", "forearmbend"],
     "hand": ["hand", "wrist"],
-    "upper_leg": ["upleg", "upperleg", "thigh", "hip", "femur", "legupper"],
+    "upper_leg": ["upleg", "upperleg", "thigh", "hip", "femur", "legupper", "thighbend"],
     "lower_leg": ["leg", "lowerleg", "shin", "calf", "knee", "loleg", "shank", "leglower"],
     "foot": ["foot", "ankle"],
     "toes": ["toebase", "toe", "toes", "ball", "toe0", "toe01"],
@@ -281,14 +281,19 @@ def find_roles(skel: Skeleton, maps: dict[str, str] | None = None, required: boo
         roles[role] = j
         used.add(j)
 
-    def pick(role, prefer_under=None, exclude=()):
-        cands = [(r, j) for r, j in _candidates(keys, role) if j not in used and j not in exclude]
+    def pick(role, prefer_under=None, nearest=False):
+        """The best-named joint for role; under `prefer_under` if any is;
+        with nearest, the one closest below it first (SMPL's wrist before
+        its hand, ankle before its foot)."""
+        cands = [(r, j) for r, j in _candidates(keys, role) if j not in used]
         if not cands:
             return None
         if prefer_under is not None:
             under = [(r, j) for r, j in cands if _is_ancestor(skel, prefer_under, j)]
             if under:
                 cands = under
+                if nearest:
+                    cands.sort(key=lambda rj: (len(skel.chain(rj[1])), rj[0]))
         return cands[0][1]
 
     def setr(role, j):
@@ -302,7 +307,7 @@ def find_roles(skel: Skeleton, maps: dict[str, str] | None = None, required: boo
     for side in ("left", "right"):
         setr(f"{side}_upper_arm", pick(f"{side}_upper_arm", roles.get("hips")))
         ua = roles.get(f"{side}_upper_arm")
-        setr(f"{side}_forearm", pick(f"{side}_forearm", ua))
+        setr(f"{side}_forearm", pick(f"{side}_forearm", ua, nearest=True))
         fa = roles.get(f"{side}_forearm")
         if fa is not None and ua is None:
             # a forearm without a named upper arm: its parent chain
@@ -314,7 +319,7 @@ def find_roles(skel: Skeleton, maps: dict[str, str] | None = None, required: boo
             if len(kids) == 1:
                 setr(f"{side}_forearm", kids[0])
         fa = roles.get(f"{side}_forearm")
-        h = pick(f"{side}_hand", fa)
+        h = pick(f"{side}_hand", fa, nearest=True)
         if fa is not None and (h is None or not _is_ancestor(skel, fa, h)):
             child = _best_child(skel, fa, keys, used)
             if child is not None:
@@ -322,18 +327,18 @@ def find_roles(skel: Skeleton, maps: dict[str, str] | None = None, required: boo
         setr(f"{side}_hand", h)
         setr(f"{side}_upper_leg", pick(f"{side}_upper_leg", roles.get("hips")))
         ul = roles.get(f"{side}_upper_leg")
-        setr(f"{side}_lower_leg", pick(f"{side}_lower_leg", ul))
+        setr(f"{side}_lower_leg", pick(f"{side}_lower_leg", ul, nearest=True))
         if f"{side}_lower_leg" not in roles and ul is not None:
             kids = [c for c in skel.children(ul) if c not in used]
             if len(kids) == 1:
                 setr(f"{side}_lower_leg", kids[0])
         ll = roles.get(f"{side}_lower_leg")
-        f = pick(f"{side}_foot", ll)
+        f = pick(f"{side}_foot", ll, nearest=True)
         if f is None and ll is not None:
             f = _best_child(skel, ll, keys, used)
         setr(f"{side}_foot", f)
         ft = roles.get(f"{side}_foot")
-        t = pick(f"{side}_toes", ft)
+        t = pick(f"{side}_toes", ft, nearest=True)
         if t is not None and ft is not None and not _is_ancestor(skel, ft, t):
             t = None
         if t is None and ft is not None:

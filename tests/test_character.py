@@ -205,13 +205,58 @@ def rig(conv: str) -> tuple[Skeleton, dict[str, str]]:
             add(f"Bip01 {S} UpperArm", f"Bip01 {S} Clavicle", P(f"{s}_upper_arm"), f"{s}_upper_arm")
             add(f"Bip01 {S} Forearm", f"Bip01 {S} UpperArm", P(f"{s}_forearm"), f"{s}_forearm")
             add(f"Bip01 {S} Hand", f"Bip01 {S} Forearm", P(f"{s}_hand"), f"{s}_hand")
+    elif conv == "smpl":
+        # joints named after the joint: L_Shoulder is the upper arm, L_Collar
+        # the clavicle, L_Wrist the hand, L_Ankle the foot, L_Foot the toes
+        add("Pelvis", None, P("hips"), "hips")
+        for s, S in (("left", "L"), ("right", "R")):
+            add(f"{S}_Hip", "Pelvis", P(f"{s}_upper_leg"), f"{s}_upper_leg")
+            add(f"{S}_Knee", f"{S}_Hip", P(f"{s}_lower_leg"), f"{s}_lower_leg")
+            add(f"{S}_Ankle", f"{S}_Knee", P(f"{s}_foot"), f"{s}_foot")
+            add(f"{S}_Foot", f"{S}_Ankle", P(f"{s}_toes"), f"{s}_toes")
+        add("Spine1", "Pelvis", P("spine"), "spine")
+        add("Spine2", "Spine1", _mid(P("spine"), P("chest")))
+        add("Spine3", "Spine2", P("chest"), "chest")
+        add("Neck", "Spine3", P("neck"), "neck")
+        add("Head", "Neck", P("head"), "head")
+        for s, S in (("left", "L"), ("right", "R")):
+            sx = 1 if S == "L" else -1
+            add(f"{S}_Collar", "Spine3", P(f"{s}_shoulder"), f"{s}_shoulder")
+            add(f"{S}_Shoulder", f"{S}_Collar", P(f"{s}_upper_arm"), f"{s}_upper_arm")
+            add(f"{S}_Elbow", f"{S}_Shoulder", P(f"{s}_forearm"), f"{s}_forearm")
+            add(f"{S}_Wrist", f"{S}_Elbow", P(f"{s}_hand"), f"{s}_hand")
+            add(f"{S}_Hand", f"{S}_Wrist", P(f"{s}_hand") + [sx * 8, 0, 0])
+    elif conv == "daz":
+        add("hip", None, P("hips"), "hips")
+        add("pelvis", "hip", P("hips") + [0, -2, 0])
+        for s, S in (("left", "l"), ("right", "r")):
+            add(f"{S}ThighBend", "pelvis", P(f"{s}_upper_leg"), f"{s}_upper_leg")
+            add(f"{S}ThighTwist", f"{S}ThighBend", _mid(P(f"{s}_upper_leg"), P(f"{s}_lower_leg")))
+            add(f"{S}Shin", f"{S}ThighTwist", P(f"{s}_lower_leg"), f"{s}_lower_leg")
+            add(f"{S}Foot", f"{S}Shin", P(f"{s}_foot"), f"{s}_foot")
+            add(f"{S}Metatarsals", f"{S}Foot", _mid(P(f"{s}_foot"), P(f"{s}_toes")))
+            add(f"{S}Toe", f"{S}Metatarsals", P(f"{s}_toes"), f"{s}_toes")
+        add("abdomenLower", "hip", P("spine"), "spine")
+        add("abdomenUpper", "abdomenLower", _mid(P("spine"), P("chest"), 0.4))
+        add("chestLower", "abdomenUpper", _mid(P("spine"), P("chest"), 0.8))
+        add("chestUpper", "chestLower", P("chest"), "chest")
+        add("neckLower", "chestUpper", P("neck"), "neck")
+        add("neckUpper", "neckLower", _mid(P("neck"), P("head")))
+        add("head", "neckUpper", P("head"), "head")
+        for s, S in (("left", "l"), ("right", "r")):
+            add(f"{S}Collar", "chestUpper", P(f"{s}_shoulder"), f"{s}_shoulder")
+            add(f"{S}ShldrBend", f"{S}Collar", P(f"{s}_upper_arm"), f"{s}_upper_arm")
+            add(f"{S}ShldrTwist", f"{S}ShldrBend", _mid(P(f"{s}_upper_arm"), P(f"{s}_forearm")))
+            add(f"{S}ForearmBend", f"{S}ShldrTwist", P(f"{s}_forearm"), f"{s}_forearm")
+            add(f"{S}ForearmTwist", f"{S}ForearmBend", _mid(P(f"{s}_forearm"), P(f"{s}_hand")))
+            add(f"{S}Hand", f"{S}ForearmTwist", P(f"{s}_hand"), f"{s}_hand")
     else:
         raise ValueError(conv)
     # file order must have parents first; the builders above do
     return build(J), exp
 
 
-CONVENTIONS = ["cmu", "mixamo", "humanik", "unreal", "rigify", "bandai", "robot", "biped"]
+CONVENTIONS = ["cmu", "mixamo", "humanik", "unreal", "rigify", "bandai", "robot", "biped", "smpl", "daz"]
 
 
 # ---------------------------------------------------------------- default character
@@ -485,13 +530,13 @@ def _synthetic_clip(tsk, roles, F, frames=240):
     return Motion(tsk, rot, trans, 1 / 30)
 
 
-@pytest.mark.parametrize("conv", ["bandai", "cmu", "mixamo", "unreal", "biped"])
+@pytest.mark.parametrize("conv", ["bandai", "cmu", "mixamo", "unreal", "biped", "smpl", "daz"])
 def test_rule_recovers_the_tpose_of_a_tilted_rig_from_its_motion(conv):
     """A rig whose zero pose is not a T-pose (every segment frame turned):
     from a clip showing how its knees and elbows bend and its feet stand,
     the rule finds the T-pose: same joint positions as the straight rig and,
     for every bone with an anatomical reference, the same global rotation."""
-    r = np.random.default_rng(["bandai", "cmu", "mixamo", "unreal", "biped"].index(conv))
+    r = np.random.default_rng(CONVENTIONS.index(conv))
     skel, _ = rig(conv)
     roles = find_roles(skel)
     F = _chain_frames(skel, roles, r)
@@ -541,7 +586,7 @@ def test_wrong_twist_would_flip_the_knee():
         assert p[0, hand, 2] > p0[0, hand, 2] + 10        # forward
 
 
-@pytest.mark.parametrize("conv", ["mixamo", "unreal", "robot", "cmu", "rigify"])
+@pytest.mark.parametrize("conv", ["mixamo", "unreal", "robot", "cmu", "rigify", "daz", "smpl"])
 def test_rule_stands_up_a_zup_apose_rest(conv):
     """No clip, no profile: a rig resting Z-up and facing -Y, arms 40 degrees
     down, knees bent 10 degrees (feet flat). The rest-pose fallback stands it
