@@ -99,12 +99,16 @@ class Character:
     def _pos(self) -> np.ndarray:
         return self.tpose_fk()[1]
 
-    def _end_points(self) -> np.ndarray:
-        """T-pose positions of joints and non-zero end sites."""
+    def _foot_points(self) -> np.ndarray:
+        """T-pose positions of the feet, everything below them and their non-zero end sites."""
         g, p = self.tpose_fk()
-        pts = [p]
-        for j, e in self.skeleton.end_sites.items():
-            if np.linalg.norm(e) > 0:
+        s = self.skeleton
+        feet = [self.roles[r] for r in ("left_foot", "right_foot", "left_toes", "right_toes") if r in self.roles]
+        js = sorted({j for j in range(s.n) if any(f in s.chain(j) for f in feet)})
+        pts = [p[js]]
+        for j in js:
+            e = s.end_sites.get(j)
+            if e is not None and np.linalg.norm(e) > 0:
                 pts.append((p[j] + Q.rotate(g[j], e))[None])
         return np.concatenate(pts)
 
@@ -112,14 +116,15 @@ class Character:
     def floor_y(self) -> float:
         """Height of the floor in tpose_fk coordinates (skeleton units): from
         the rig profile's flat-stance ankle height where known, else the
-        lowest joint or end site of the T-pose."""
+        lowest point of the feet (toes, joints below them, end sites) in the
+        T-pose."""
         p = self._pos()
         prof = self.info.get("profile") or {}
         ah = prof.get("ankle_height") or {}
         ys = [p[self.roles[s + "_foot"], 1] - ah[s] for s in ("left", "right") if s in ah]
         if ys:
             return float(min(ys))
-        return float(self._end_points()[:, 1].min())
+        return float(self._foot_points()[:, 1].min())
 
     @property
     def head_top_y(self) -> float:

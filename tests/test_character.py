@@ -707,3 +707,21 @@ def test_shipped_profiles_are_reproducible(tmp_path, shared):
     from importlib import resources
     shipped = json.loads(resources.files("mocap7").joinpath("data/rig_profiles.json").read_text())
     assert json.loads(out.read_text()) == shipped
+
+
+def test_tpose_motion_stands_on_the_floor_and_chains():
+    skel, _ = rig("unreal")
+    ch = character_from_skeleton(skel)
+    m = ch.tpose_motion(frames=3)
+    assert m.rotations.shape == (3, skel.n, 4)
+    g, p = fk(skel, m.rotations, m.translations)
+    assert np.allclose(p[0], p[2])
+    low = min(p[0, ch.roles["left_toes"], 1], p[0, ch.roles["left_foot"], 1])
+    assert low == pytest.approx(0.0, abs=1e-6)           # the feet's lowest point on y = 0 (not the root)
+    names = lambda js: [skel.names[j] for j in js]        # noqa: E731
+    assert names(ch.spine_chain()) == ["pelvis", "spine_01", "spine_02", "spine_03", "spine_04", "spine_05"]
+    assert names(ch.neck_chain()) == ["neck_01", "neck_02", "head"]
+    assert names(ch.limb_chain("left", "arm")) == ["clavicle_l", "upperarm_l", "lowerarm_l", "hand_l"]
+    assert names(ch.limb_chain("right", "leg")) == ["thigh_r", "calf_r", "foot_r"]
+    with pytest.raises(CharacterError, match="no joint for role 'left_toes'"):
+        character_from_skeleton(rig("robot")[0]).joint("left_toes")
