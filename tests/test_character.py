@@ -725,3 +725,19 @@ def test_tpose_motion_stands_on_the_floor_and_chains():
     assert names(ch.limb_chain("right", "leg")) == ["thigh_r", "calf_r", "foot_r"]
     with pytest.raises(CharacterError, match="no joint for role 'left_toes'"):
         character_from_skeleton(rig("robot")[0]).joint("left_toes")
+
+
+@pytest.mark.parametrize("conv", ["bandai", "mixamo", "robot"])
+def test_reference_pose_hint_keeps_a_tpose_bind_pose(conv):
+    """A glTF-style rig: arbitrary joint frames and a bind pose given as
+    rest rotations (hints["reference"]) that already is the T-pose: the rule
+    returns that bind pose for every joint."""
+    skel, _ = rig(conv)
+    roles = find_roles(skel)
+    F = _chain_frames(skel, roles, np.random.default_rng(11))
+    tsk = _tilt(skel, None, F)
+    L = np.array([F[j] if tsk.parents[j] < 0 else Q.inv_mul(F[tsk.parents[j]], F[j]) for j in range(tsk.n)])
+    T, info = tpose_rotations(tsk, roles, hints={"reference": L}, return_info=True)
+    assert info["source"] == "rest pose" and info["rest_upright"]
+    err = np.degrees(Q.angle_between(T, L))
+    assert err.max() < 1e-4, tsk.names[int(np.argmax(err))]
