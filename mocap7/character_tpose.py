@@ -356,12 +356,6 @@ def tpose_rotations(skel: Skeleton, roles: dict[str, int], motion=None, hints: d
         return Q.rotate(g0[j], v)
 
     # where each bone points: the next joint of its chain (first one away from it)
-    def bone_world(j, target):
-        v = p0[target] - p0[j]
-        if np.linalg.norm(v) > 1e-9:
-            return v
-        return None
-
     def first_away(j, path):
         for k in path:
             v = p0[k] - p0[j]
