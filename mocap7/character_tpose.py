@@ -66,6 +66,9 @@ SNAP_DEG = 6.0
 REST_BEND_DEG = 8.0
 #: At most this many frames of a character file's own motion are read for its hinges and feet.
 MAX_LEARN_FRAMES = 30000
+#: A character file's own motion overrides a clip-learned profile's flat foot
+#: when it shows at least this many planted frames of that foot.
+MIN_OWN_STANCE_FRAMES = 30
 #: Fallback foot tilt (ankle -> toes below horizontal) when nothing says how the foot lies flat.
 FALLBACK_FOOT_TILT_DEG = 20.0
 
@@ -330,6 +333,18 @@ def tpose_rotations(skel: Skeleton, roles: dict[str, int], motion=None, hints: d
         prof = find_profile(skel, roles)
         if prof is not None:
             info["source"] = f"rig profile {prof.get('name', prof.get('signature'))}"
+            if prof.get("kind") == "clips" and motion is not None and getattr(motion, "frames", 0) >= 30:
+                # how this character's feet lie flat: its own motion's flat
+                # stance where it shows one (a clip's own), else the profile's
+                n = min(motion.frames, MAX_LEARN_FRAMES)
+                own = learn_profile(skel, roles, motion.rotations[:n], motion.translations[:n], reference=ref)
+                for side in ("left", "right"):
+                    if own.get("stance_frames", {}).get(side, 0) >= MIN_OWN_STANCE_FRAMES:
+                        for k in ("foot_up", "ankle_height", "toe_height", "toes_rotation"):
+                            if side in own.get(k, {}):
+                                prof.setdefault(k, {})
+                                prof[k] = {**prof[k], side: own[k][side]}
+                        info[f"{side}_foot_source"] = "own motion"
         elif motion is not None and getattr(motion, "frames", 0) >= 30:
             n = min(motion.frames, MAX_LEARN_FRAMES)
             prof = learn_profile(skel, roles, motion.rotations[:n], motion.translations[:n], reference=ref)
@@ -415,7 +430,11 @@ def tpose_rotations(skel: Skeleton, roles: dict[str, int], motion=None, hints: d
         jf = roles[side + "_foot"]
         if side in prof.get("foot_up", {}):
             foot_up_w[side] = to_world(jf, np.asarray(prof["foot_up"][side], float))
-            info[f"{side}_foot"] = "flat stance of the clips"
+            own = info.pop(f"{side}_foot_source", None) or (
+                "own motion" if info["source"].startswith("the character's own") else None)
+            info[f"{side}_foot"] = ("flat stance of the character's own motion" if own else
+                                    "flat as in its T-pose" if prof.get("kind") == "tpose" else
+                                    "flat stance of the rig's clips")
         else:
             if upright:
                 foot_up_w[side] = up_r            # upright rest: the rest foot is flat
@@ -590,7 +609,7 @@ def build_profile_from_clips(paths: list[str], name: str, maps=None) -> dict:
         raise CharacterError("no clips given")
     roles = find_roles(skel, maps)
     prof = learn_profile(skel, roles, np.concatenate(rots), np.concatenate(trs), clip_starts=starts)
-    prof = {"name": name, "clips": len(paths), "units_m": skel.units_m, **prof}
+    prof = {"name": name, "kind": "clips", "clips": len(paths), "units_m": skel.units_m, **prof}
     return prof
 
 
@@ -602,8 +621,8 @@ def profile_from_tpose(skel: Skeleton, roles: dict[str, int], tpose: np.ndarray,
     whatever its motion shows."""
     g, p = fk(skel, np.asarray(tpose, float)[None], skel.offsets[None])
     g, p = g[0], p[0]
-    prof: dict = {"name": name, "signature": skeleton_signature(skel), "units_m": skel.units_m,
-                  "bone_dirs": _bone_dirs(skel, roles), "source": "from its T-pose"}
+    prof: dict = {"name": name, "kind": "tpose", "signature": skeleton_signature(skel),
+                  "units_m": skel.units_m, "bone_dirs": _bone_dirs(skel, roles), "source": "from its T-pose"}
     r6 = lambda v: [round(float(x), 6) for x in v]  # noqa: E731
     for side, e in (("left", -Y), ("right", Y)):
         s = side + "_"

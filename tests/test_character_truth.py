@@ -2,13 +2,15 @@
 truth BVH is an independent generator's T-pose of the Bandai-Namco rig
 (skips without ../shared).
 
-What agrees (measured on the 12 shared captures): every joint position to
-1e-4 cm except the feet; the global rotations of hips, spine, chest, neck,
-head, clavicles, upper arms, thighs and shanks to < 0.6 deg. What the
-generator takes from each clip instead of the rig (so the rule cannot
-match it): the forearm's twist (the clip's first-frame pronation, up to
-41 deg; the hand follows it) and, for clips without a clean flat stance
-(dash), the foot pitch and toes (up to 17 deg, toes joint 1.5 cm)."""
+What agrees (measured on the 12 shared captures): with the rig profile
+alone, every joint position to 1e-4 cm except the feet, and the global
+rotations of hips, spine, chest, neck, head, clavicles, upper arms, thighs
+and shanks to < 0.6 deg; the feet differ where the generator read the
+foot off that clip (dash: up to 17 deg, toes joint 1.5 cm). With the
+file's own motion (as load_character reads a BVH), the feet agree too
+(< 1.5 deg, every joint within 0.1 cm). What the rule cannot match: the
+forearm's twist (the generator keeps the clip's first-frame pronation, up
+to 41 deg; the hand follows it)."""
 from __future__ import annotations
 
 import glob
@@ -35,10 +37,10 @@ def _truths(shared):
     return files
 
 
-def _compare(path):
+def _compare(path, own_motion=False):
     m = bvh.load(path)
     s = m.skeleton
-    ch = character_from_skeleton(s)
+    ch = character_from_skeleton(s, motion=m if own_motion else None)
     gt, pt = fk(s, m.rotations[:1], m.translations[:1])
     gt, pt = gt[0], pt[0]
     g, p = ch.tpose_fk()
@@ -90,6 +92,19 @@ def test_feet_match_on_walks(shared):
             assert dpos[s.index(n)] < 0.01
         n_checked += 1
     assert n_checked
+
+
+def test_truth_file_as_character_matches_its_frame0(shared):
+    """Loaded as a character (load_character: the file's own motion shows
+    how its feet stand flat), the truth's skeleton gets the truth's T-pose,
+    feet included, on every capture; the forearm twist aside."""
+    for f in _truths(shared):
+        s, ch, dpos, dang, pt, g2, gt = _compare(f, own_motion=True)
+        assert dpos[1:].max() < 0.1, f"{f}: {s.names[1 + int(np.argmax(dpos[1:]))]} {dpos[1:].max():.3f} cm"
+        for n in RIGID + ["Foot_L", "Foot_R", "Toes_L", "Toes_R"]:
+            assert dang[s.index(n)] < 1.5, f"{f}: {n} {dang[s.index(n)]:.2f} deg"
+        hy = ch.tpose_fk()[1][ch.roles["hips"], 1] - ch.floor_y
+        assert abs(hy - pt[ch.roles["hips"], 1]) < 0.3
 
 
 def test_forearm_differs_only_by_a_twist(shared):
