@@ -66,6 +66,8 @@ SNAP_DEG = 6.0
 REST_BEND_DEG = 8.0
 #: At most this many frames of a character file's own motion are read for its hinges and feet.
 MAX_LEARN_FRAMES = 30000
+#: A planted foot: its ankle moves slower than this (m/s).
+STILL_M_PER_S = 0.06
 #: A character file's own motion overrides a clip-learned profile's flat foot
 #: when it shows at least this many planted frames of that foot.
 MIN_OWN_STANCE_FRAMES = 30
@@ -222,12 +224,14 @@ def mean_rotation(q: np.ndarray) -> np.ndarray:
 
 def learn_profile(skel: Skeleton, roles: dict[str, int], rotations: np.ndarray,
                   translations: np.ndarray | None = None, clip_starts=None,
-                  reference: np.ndarray | None = None) -> dict:
+                  reference: np.ndarray | None = None, frame_time: float = 1.0 / 30.0) -> dict:
     """Read a rig's hinge axes and flat foot off its motion.
 
     rotations (F, J, 4) local, translations (F, J, 3) local (skeleton
     units), clip_starts: indices where a new clip begins (speeds are not
-    taken across them). reference (J, 4): the rest local rotations the
+    taken across them), frame_time: seconds per frame (a planted foot's
+    ankle moves slower than STILL_M_PER_S and sits within the lowest 35 %
+    (+1 cm) of its heights). reference (J, 4): the rest local rotations the
     axes are measured from (identity: the BVH zero pose).
     Returns a profile dict (see rig_profiles.json); entries it cannot
     estimate (too little motion, no planted feet) are left out."""
@@ -256,7 +260,6 @@ def learn_profile(skel: Skeleton, roles: dict[str, int], rotations: np.ndarray,
             prof.setdefault(name + "_raw", {})[side] = [round(float(x), 5) for x in h]
     # flat foot from planted frames
     units_m = skel.units_m or 0.01
-    per_s = 1.0
     starts = np.zeros(F, bool)
     starts[0] = True
     if clip_starts is not None:
@@ -275,7 +278,7 @@ def learn_profile(skel: Skeleton, roles: dict[str, int], rotations: np.ndarray,
         v[1:] = dv
         v[1:][starts[1:]] = np.inf
         v[0] = v[1] if F > 1 else np.inf
-        still = v * per_s < 0.002 / units_m          # < 2 mm per frame
+        still = v / frame_time < STILL_M_PER_S / units_m      # the ankle barely moves
         near = (y - floor) < np.percentile(y - floor, 35) + 0.01 / units_m
         st = still & near
         if st.sum() < 10:
@@ -337,7 +340,8 @@ def tpose_rotations(skel: Skeleton, roles: dict[str, int], motion=None, hints: d
                 # how this character's feet lie flat: its own motion's flat
                 # stance where it shows one (a clip's own), else the profile's
                 n = min(motion.frames, MAX_LEARN_FRAMES)
-                own = learn_profile(skel, roles, motion.rotations[:n], motion.translations[:n], reference=ref)
+                own = learn_profile(skel, roles, motion.rotations[:n], motion.translations[:n], reference=ref,
+                                    frame_time=motion.frame_time)
                 for side in ("left", "right"):
                     if own.get("stance_frames", {}).get(side, 0) >= MIN_OWN_STANCE_FRAMES:
                         for k in ("foot_up", "ankle_height", "toe_height", "toes_rotation"):
@@ -347,7 +351,8 @@ def tpose_rotations(skel: Skeleton, roles: dict[str, int], motion=None, hints: d
                         info[f"{side}_foot_source"] = "own motion"
         elif motion is not None and getattr(motion, "frames", 0) >= 30:
             n = min(motion.frames, MAX_LEARN_FRAMES)
-            prof = learn_profile(skel, roles, motion.rotations[:n], motion.translations[:n], reference=ref)
+            prof = learn_profile(skel, roles, motion.rotations[:n], motion.translations[:n], reference=ref,
+                                 frame_time=motion.frame_time)
             info["source"] = f"the character's own motion ({motion.frames} frames)"
         else:
             prof = {}
@@ -599,6 +604,7 @@ def build_profile_from_clips(paths: list[str], name: str, maps=None) -> dict:
         m = bvh.load(pth)
         if skel is None:
             skel = m.skeleton
+            frame_time = m.frame_time
         elif skeleton_signature(m.skeleton) != skeleton_signature(skel):
             raise CharacterError(f"{pth}: not the same rig as {paths[0]}")
         starts.append(n)
@@ -608,7 +614,8 @@ def build_profile_from_clips(paths: list[str], name: str, maps=None) -> dict:
     if skel is None:
         raise CharacterError("no clips given")
     roles = find_roles(skel, maps)
-    prof = learn_profile(skel, roles, np.concatenate(rots), np.concatenate(trs), clip_starts=starts)
+    prof = learn_profile(skel, roles, np.concatenate(rots), np.concatenate(trs), clip_starts=starts,
+                         frame_time=frame_time)
     prof = {"name": name, "kind": "clips", "clips": len(paths), "units_m": skel.units_m, **prof}
     return prof
 
