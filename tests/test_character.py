@@ -741,3 +741,13 @@ def test_reference_pose_hint_keeps_a_tpose_bind_pose(conv):
     assert info["source"] == "rest pose" and info["rest_upright"]
     err = np.degrees(Q.angle_between(T, L))
     assert err.max() < 1e-4, tsk.names[int(np.argmax(err))]
+
+
+def test_hierarchy_only_bvh_is_a_character(tmp_path):
+    skel, _ = rig("mixamo")
+    text = bvh.hierarchy_text(skel)
+    p = tmp_path / "h.bvh"
+    p.write_text(text)
+    ch = load_character(str(p))
+    assert ch.skeleton.names[ch.roles["left_hand"]] == "mixamorig:LeftHand"
+    assert ch.height_m == pytest.approx(1.75, abs=0.01)
