@@ -190,13 +190,17 @@ def _rest_positions(skel: Skeleton) -> np.ndarray:
 
 # ---------------------------------------------------------------- matching
 
-def _candidates(keys: list[str], role: str) -> list[tuple[int, int]]:
-    """(rank, joint) of the joints whose key is one of the role's keys."""
+_HELPER_PREFIX = re.compile(r"^(?:org|mch)[_\-. ]", re.I)
+
+
+def _candidates(keys: list[str], role: str, helpers=None) -> list[tuple[float, int]]:
+    """(rank, joint) of the joints whose key is one of the role's keys, best
+    first; a Rigify helper copy (ORG-/MCH-) ranks after the deforming one."""
     rk = role_keys(role)
     out = []
     for j, k in enumerate(keys):
         if k in rk:
-            out.append((rk.index(k), j))
+            out.append((rk.index(k) + (0.5 if helpers is not None and helpers[j] else 0.0), j))
     out.sort()
     return out
 
@@ -274,6 +278,7 @@ def find_roles(skel: Skeleton, maps: dict[str, str] | None = None, required: boo
     maps = {_check_role(k): v for k, v in (maps or {}).items()}
     pre = common_prefix(skel.names)
     keys = [normalize_name(n, pre) for n in skel.names]
+    helpers = [bool(_HELPER_PREFIX.match(_NS.sub("", n))) for n in skel.names]
     roles: dict[str, int] = {}
     used: set[int] = set()
     for role, name in maps.items():
@@ -285,7 +290,7 @@ def find_roles(skel: Skeleton, maps: dict[str, str] | None = None, required: boo
         """The best-named joint for role; under `prefer_under` if any is;
         with nearest, the one closest below it first (SMPL's wrist before
         its hand, ankle before its foot)."""
-        cands = [(r, j) for r, j in _candidates(keys, role) if j not in used]
+        cands = [(r, j) for r, j in _candidates(keys, role, helpers) if j not in used]
         if not cands:
             return None
         if prefer_under is not None:

@@ -751,3 +751,19 @@ def test_hierarchy_only_bvh_is_a_character(tmp_path):
     ch = load_character(str(p))
     assert ch.skeleton.names[ch.roles["left_hand"]] == "mixamorig:LeftHand"
     assert ch.height_m == pytest.approx(1.75, abs=0.01)
+
+
+def test_rigify_deform_bones_win_over_helper_copies():
+    skel, exp = rig("rigify")
+    # an ORG- copy of every bone, listed first, hanging off the root
+    names = [n.replace("Armature|", "") for n in skel.names]
+    J = [("root", None, np.zeros(3))]
+    P = fk(skel, Q.identity((1, skel.n)), skel.offsets[None])[1][0]
+    for n, p in zip(names, P):
+        J.append(("ORG-" + n, "root", p))
+    for j, (n, p) in enumerate(zip(names, P)):
+        par = skel.parents[j]
+        J.append(("DEF-" + n, "DEF-" + names[par] if par >= 0 else "root", p))
+    s2 = build(J)
+    roles = find_roles(s2)
+    assert {r: s2.names[j] for r, j in roles.items()} == {r: "DEF-" + n.replace("Armature|", "") for r, n in exp.items()}
