@@ -345,15 +345,20 @@ def test_validator_default_body_zero_issues(tmp_path):
     write_gltf(str(p), m, ch, name="take01")
     iss = assert_clean(p)
     assert iss["numInfos"] == 0, iss["messages"][:5]
+    frames = [0, 19, 39]
+    pos, _ = three_positions(p, "take01", frames, m.frame_time)
+    ref = world_positions_fk(m)[frames]
+    err = max(np.abs(pos[j] - ref[:, j]).max() for j in range(ch.skeleton.n))
+    assert err < 1e-3, f"three.js vs fk on the default character: {err * 1000:.3f} mm"
 
 
 @needs_node
-@pytest.mark.parametrize("ext", [".glb", ".gltf"])
-def test_three_matches_fk_within_1mm(tmp_path, ext):
+@pytest.mark.parametrize("ext,embed", [(".glb", False), (".gltf", False), (".gltf", True)])
+def test_three_matches_fk_within_1mm(tmp_path, ext, embed):
     ch = humanoid()
     m = synthetic_motion(ch, 60, seed=1)
     p = tmp_path / f"h{ext}"
-    write_gltf(str(p), m, ch, name="h")
+    write_gltf(str(p), m, ch, name="h", embed=embed)
     assert_clean(p)
     frames = [0, 7, 31, 59]
     pos, out = three_positions(p, "h", frames, m.frame_time)
