@@ -247,65 +247,85 @@ def hierarchy_text(skel: Skeleton) -> str:
     return out.getvalue()
 
 
+_TABLES: dict = {}
+
+
+def _digits(n: int, width: int, pad: int) -> np.ndarray:
+    """(n, width) uint8: the decimal digits of 0..n-1, right-aligned, leading
+    zeros replaced by `pad` (b'0' for fractions, b' ' for integer parts)."""
+    k = np.arange(n, dtype=np.int64)
+    cols = [(k // 10 ** p) % 10 for p in range(width - 1, -1, -1)]
+    d = np.stack(cols, axis=1).astype(np.uint8) + ord("0")
+    if pad != ord("0"):
+        lead = np.stack([k < 10 ** p for p in range(width - 1, -1, -1)], axis=1)
+        lead[:, -1] = False          # the units digit always shows
+        d[lead] = pad
+    return d
+
+
+def _digit_tables(decimals: int, int_width: int):
+    """Lookup tables: fraction digits for 0..10^d-1 and right-aligned signed
+    integer parts ('   -12', '     7') for 0..10^(int_width-1)-1."""
+    key = (decimals, int_width)
+    if key not in _TABLES:
+        frac = _digits(10 ** decimals, decimals, ord("0")) if decimals else None
+        m = 10 ** (int_width - 1)
+        body = _digits(m, int_width - 1, ord(" "))
+        pos = np.concatenate([np.full((m, 1), ord(" "), np.uint8), body], axis=1)
+        neg = pos.copy()
+        # the minus sign right before the first digit
+        first = np.argmax(body != ord(" "), axis=1)          # index in body of the first digit
+        neg[np.arange(m), first] = ord("-")
+        _TABLES[key] = (frac, np.concatenate([pos, neg]))
+    return _TABLES[key]
+
+
 def format_table(values: np.ndarray, decimals: int = 5) -> bytes:
     """Format an (F, C) float table as whitespace-separated text lines, fast.
 
-    Vectorised fixed-point formatting: each column gets a fixed width (its
-    largest magnitude decides), numbers are right-aligned with leading
-    spaces, one space between columns, '\\n' after each row. Values are
-    rounded to `decimals` places (half away from zero)."""
+    Fixed-point, every number right-aligned in one width (enough for the
+    largest integer part of the table), a space between columns and '\n'
+    after each row; digits come from lookup tables (vectorised, no per-value
+    Python). Values are rounded to `decimals` places, half away from zero."""
     v = np.asarray(values, dtype=np.float64)
     F, C = v.shape
     if F == 0:
         return b""
+    if C == 0:
+        return b"\n" * F
     v = np.where(np.isfinite(v), v, 0.0)
     scale = 10 ** decimals
-    iv = np.rint(np.abs(v) * scale).astype(np.int64)
+    iv = np.floor(np.abs(v) * scale + 0.5).astype(np.int64)
     neg = (v < 0) & (iv > 0)
     ip = iv // scale
-    fp = iv % scale
-    # integer digits per column
-    maxint = ip.max(axis=0)
-    nint = np.maximum(1, np.floor(np.log10(np.maximum(maxint, 1))).astype(int) + 1)
-    widths = nint + 1 + (decimals + 1 if decimals > 0 else 0)  # sign + int + '.' + frac
-    line_w = int(widths.sum()) + C  # separators + newline
-    buf = np.full((F, line_w), ord(" "), dtype=np.uint8)
-    pos = 0
-    for c in range(C):
-        w = int(widths[c])
-        ni = int(nint[c])
-        start = pos + (1 if c > 0 else 0)
-        if c > 0:
-            pos += 1
-        # fraction
-        if decimals > 0:
-            f = fp[:, c].copy()
-            for k in range(decimals):
-                buf[:, start + w - 1 - k] = ord("0") + (f % 10)
-                f //= 10
-            buf[:, start + w - 1 - decimals] = ord(".")
-        # integer part, right-aligned before the point
-        n = ip[:, c].copy()
-        int_end = start + w - (decimals + 1 if decimals > 0 else 0)  # exclusive
-        ndig = np.maximum(1, np.floor(np.log10(np.maximum(n, 1))).astype(int) + 1)
-        for k in range(ni):
-            d = (n // (10 ** k)) % 10
-            col = int_end - 1 - k
-            buf[:, col] = np.where(k < ndig, ord("0") + d, ord(" "))
-        # sign just before the first digit
-        sign_col = int_end - 1 - ndig  # per row
-        rows = np.nonzero(neg[:, c])[0]
-        buf[rows, sign_col[rows]] = ord("-")
-        pos = start + w
-    buf[:, -1] = ord("\n")
-    return buf.tobytes()
+    maxint = int(ip.max())
+    digits = max(1, len(str(maxint)))
+    if digits > 9:
+        raise ValueError("value too large for a BVH table")
+    iw = digits + 1                      # sign + digits
+    frac, signed = _digit_tables(decimals, iw) if digits <= 6 else (None, None)
+    if signed is None:
+        # very large numbers: fall back to numpy's formatter (rare)
+        fmt = " ".join([f"%.{decimals}f"] * C) + "\n"
+        return "".join(fmt % tuple(r) for r in v).encode()
+    w = iw + (decimals + 1 if decimals else 0)
+    out = np.empty((F, C, w + 1), dtype=np.uint8)
+    ip += neg * (10 ** digits)           # the second half of the table carries the minus sign
+    out[:, :, :iw] = signed[ip]
+    if decimals:
+        out[:, :, iw] = ord(".")
+        out[:, :, iw + 1:w] = frac[iv % scale]
+    out[:, :, w] = ord(" ")
+    out = out.reshape(F, C * (w + 1))
+    out[:, -1] = ord("\n")
+    return out.tobytes()
 
 
 def dumps_header(skel: Skeleton, frames: int, frame_time: float) -> bytes:
     return (hierarchy_text(skel) + f"MOTION\nFrames: {frames}\nFrame Time: {frame_time:.10g}\n").encode()
 
 
-def write(path: str, motion: Motion, decimals: int = 5, force: bool = True) -> None:
+def write(path: str, motion: Motion, decimals: int = 4, force: bool = True) -> None:
     """Write a Motion as BVH (atomically; '-' is stdout)."""
     from .fileio import atomic_output
     data = local_to_channels(motion.skeleton, motion.rotations, motion.translations)
@@ -313,7 +333,7 @@ def write(path: str, motion: Motion, decimals: int = 5, force: bool = True) -> N
         write_to(f, motion.skeleton, data, motion.frame_time, decimals)
 
 
-def write_to(f, skel: Skeleton, data: np.ndarray, frame_time: float, decimals: int = 5, chunk: int = 20000):
+def write_to(f, skel: Skeleton, data: np.ndarray, frame_time: float, decimals: int = 4, chunk: int = 20000):
     f.write(dumps_header(skel, data.shape[0], frame_time))
     for a in range(0, data.shape[0], chunk):
         f.write(format_table(data[a:a + chunk], decimals))

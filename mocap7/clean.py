@@ -102,8 +102,8 @@ def _parity(pos: np.ndarray, valid: np.ndarray):
     p = np.nan_to_num(pos)
     pp = np.nan_to_num(pp)
     dot = np.sum(p * pp, axis=-1)
-    same = np.linalg.norm(p - pp, axis=-1)
-    other = np.linalg.norm(p + pp, axis=-1)
+    same = Q.norm(p - pp)
+    other = Q.norm(p + pp)
     gap = np.arange(F)[:, None] - prev
     new_seg = valid & (~has_prev | (gap > 4))
     flip = valid & has_prev & ~new_seg & (dot < 0) & (other < same)
@@ -114,11 +114,11 @@ def _parity(pos: np.ndarray, valid: np.ndarray):
 
 def _seg_choose(seg: np.ndarray, valid: np.ndarray, cost_keep: np.ndarray, cost_flip: np.ndarray) -> np.ndarray:
     """Per stretch, +1 where keeping the branch costs less in sum, else -1 (per frame)."""
-    out = np.ones(seg.shape[0])
-    for g in np.unique(seg[valid]):
-        m = valid & (seg == g)
-        out[m] = 1.0 if np.nansum(cost_keep[m]) <= np.nansum(cost_flip[m]) else -1.0
-    return out
+    n = int(seg.max()) + 1 if seg.size else 1
+    ck = np.bincount(seg[valid], weights=np.nan_to_num(cost_keep[valid]), minlength=n)
+    cf = np.bincount(seg[valid], weights=np.nan_to_num(cost_flip[valid]), minlength=n)
+    choice = np.where(ck <= cf, 1.0, -1.0)
+    return np.where(valid, choice[seg], 1.0)
 
 
 def repair_hemisphere(pos: np.ndarray, valid: np.ndarray, sites, report: dict) -> np.ndarray:
@@ -162,8 +162,8 @@ def repair_hemisphere(pos: np.ndarray, valid: np.ndarray, sites, report: dict) -
             continue
         k = idx[name]
         p = np.nan_to_num(out[:, k])
-        ck = sum(np.maximum(np.linalg.norm(p - resolved[r], axis=-1) - reach, 0) for r in refs)
-        cf = sum(np.maximum(np.linalg.norm(-p - resolved[r], axis=-1) - reach, 0) for r in refs)
+        ck = sum(np.maximum(Q.norm(p - resolved[r]) - reach, 0) for r in refs)
+        cf = sum(np.maximum(Q.norm(-p - resolved[r]) - reach, 0) for r in refs)
         fix(k, ck, cf)
     report["hemisphere_flips"] = int(flip.sum())
     report["hemisphere_stretches"] = int(sum(len(np.unique(seg[valid[:, k], k])) for k in range(S)))
@@ -214,16 +214,16 @@ def detect_spikes(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, spike_m:
             bridge = h00 * pm1 + h10 * v0 + h01 * pp1 + h11 * v1
             ok &= valid[a0 + i - 1:a0 + i - 1 + n]
             devs.append(p[a0 + i - 1:a0 + i - 1 + n] - bridge)
-        D = np.stack(devs)                       # (L, n, S, 3)
-        mag = np.linalg.norm(D, axis=-1)         # (L, n, S)
+        mags = [Q.norm(d) for d in devs]           # each (n, S)
+        mag_min = mags[0] if L == 1 else np.minimum.reduce(mags)
         # the bridge is less sure across a sharp change of velocity: widen the bar there
-        thr = spike_m + 0.25 * np.linalg.norm(v1 - v0, axis=-1) / T
-        cond = ok & np.all(mag > thr, axis=0)
-        if L > 1:
-            mean = D.mean(axis=0)
-            spread = np.max(np.linalg.norm(D - mean, axis=-1), axis=0)
-            cond &= spread < 0.35 * np.linalg.norm(mean, axis=-1)
-        score = np.where(cond, np.min(mag, axis=0), 0.0)
+        thr = spike_m + 0.25 * Q.norm(v1 - v0) / T
+        cond = ok & (mag_min > thr)
+        if L > 1 and cond.any():
+            mean = sum(devs) / L
+            spread = np.maximum.reduce([Q.norm(d - mean) for d in devs])
+            cond &= spread < 0.35 * Q.norm(mean)
+        score = np.where(cond, mag_min, 0.0)
         for a, k in np.argwhere(cond):
             cands.append((float(score[a, k]), int(a + a0), L, int(k)))
     # a spike also bends the bridges of the runs next to it: keep the best

@@ -62,8 +62,8 @@ def two_bone(base: np.ndarray, target: np.ndarray, L1: float, L2: float,
     b = bend_dir - np.sum(bend_dir * u, axis=-1, keepdims=True) * u
     bn = np.linalg.norm(b, axis=-1)
     # degenerate: pick any perpendicular
-    fallback = np.cross(u, np.array([0.0, 0.0, 1.0]))
-    fb2 = np.cross(u, np.array([1.0, 0.0, 0.0]))
+    fallback = Q.cross(u, np.array([0.0, 0.0, 1.0]))
+    fb2 = Q.cross(u, np.array([1.0, 0.0, 0.0]))
     fallback = np.where(np.linalg.norm(fallback, axis=-1, keepdims=True) < 1e-6, fb2, fallback)
     b = np.where((bn < 1e-9)[:, None], fallback, b)
     b = _unit(b)
@@ -75,16 +75,23 @@ def two_bone(base: np.ndarray, target: np.ndarray, L1: float, L2: float,
 def frame_rotation(a_from: np.ndarray, b_from: np.ndarray, a_to: np.ndarray, b_to: np.ndarray) -> np.ndarray:
     """The rotation taking the frame spanned by (a_from, b_from) to the one by
     (a_to, b_to): a maps exactly onto a, b onto the part of b perpendicular
-    to a. All (F, 3) (or broadcastable); returns (F, 4)."""
-    def basis(a, b):
-        x = _unit(a)
-        z = _unit(np.cross(x, b))
-        y = np.cross(z, x)
-        return np.stack([x, y, z], axis=-1)  # columns
-    Mf = basis(a_from, b_from)
-    Mt = basis(a_to, b_to)
-    R = Mt @ np.swapaxes(Mf, -1, -2)
-    return Q.from_matrix(R)
+    to a. All (F, 3) (or broadcastable); returns (F, 4).
+
+    Built as the shortest arc a_from -> a_to followed by the twist about
+    a_to that brings the carried b onto b_to (no matrices)."""
+    q1 = Q.between(np.broadcast_to(a_from, np.broadcast_shapes(np.shape(a_from), np.shape(a_to))), a_to)
+    at = _unit(a_to)
+    b1 = Q.rotate(q1, np.broadcast_to(b_from, at.shape))
+    # components perpendicular to a_to
+    b1 = b1 - np.sum(b1 * at, -1, keepdims=True) * at
+    bt = b_to - np.sum(b_to * at, -1, keepdims=True) * at
+    s = np.sum(Q.cross(b1, bt) * at, -1)
+    c = np.sum(b1 * bt, -1)
+    half = 0.5 * np.arctan2(s, c)
+    tw = np.empty(at.shape[:-1] + (4,))
+    tw[..., 0] = np.cos(half)
+    tw[..., 1:] = at * np.sin(half)[..., None]
+    return Q.mul(tw, q1)
 
 
 def limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T):
@@ -97,7 +104,7 @@ def limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T):
     Returns D1, D2 (F, 4): G_bone = D * G_bone_T."""
     d1 = mid - base
     d2 = end - mid
-    n = np.cross(d1, d2)
+    n = Q.cross(d1, d2)
     nn = np.linalg.norm(n, axis=-1, keepdims=True)
     # straight limb: keep the normal from the bend direction implied by geometry
     # (the caller passes the solved positions, which are never exactly straight

@@ -25,7 +25,7 @@ def identity(shape=()) -> np.ndarray:
 
 
 def normalize(q: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    n = np.sqrt(np.einsum("...i,...i->...", q, q))[..., None]
     return q / np.where(n > 0, n, 1.0)
 
 
@@ -40,12 +40,33 @@ def mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a*b (b applied first)."""
     aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return np.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], axis=-1)
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = aw * bw - ax * bx - ay * by - az * bz
+    out[..., 1] = aw * bx + ax * bw + ay * bz - az * by
+    out[..., 2] = aw * by - ax * bz + ay * bw + az * bx
+    out[..., 3] = aw * bz + ax * by - ay * bx + az * bw
+    return out
+
+
+def cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis (..., 3), faster than np.cross on big arrays."""
+    ux, uy, uz = u[..., 0], u[..., 1], u[..., 2]
+    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
+    out = np.empty(np.broadcast_shapes(u.shape, v.shape))
+    out[..., 0] = uy * vz - uz * vy
+    out[..., 1] = uz * vx - ux * vz
+    out[..., 2] = ux * vy - uy * vx
+    return out
+
+
+def dot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Dot product over the last axis."""
+    return np.einsum("...i,...i->...", u, v)
+
+
+def norm(v: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis (faster than np.linalg.norm)."""
+    return np.sqrt(np.einsum("...i,...i->...", v, v))
 
 
 def inv_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -62,8 +83,12 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate vectors v (..., 3) by unit quaternions q (..., 4)."""
     w = q[..., :1]
     u = q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    t = cross(u, v)
+    t *= 2.0
+    out = cross(u, t)
+    out += v
+    out += w * t
+    return out
 
 
 def inv_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -142,19 +167,30 @@ def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """The shortest rotation taking direction u to direction v (..., 3)."""
-    u = u / np.linalg.norm(u, axis=-1, keepdims=True)
-    v = v / np.linalg.norm(v, axis=-1, keepdims=True)
-    c = np.sum(u * v, axis=-1)
-    axis = np.cross(u, v)
-    q = np.concatenate([(1.0 + c)[..., None], axis], axis=-1)
+    u = u / norm(u)[..., None]
+    v = v / norm(v)[..., None]
+    c = dot(u, v)
+    axis = cross(u, v)
+    q = np.empty(np.broadcast_shapes(c.shape + (4,), axis.shape[:-1] + (4,)))
+    q[..., 0] = 1.0 + c
+    q[..., 1:] = axis
     # opposite vectors: rotate pi about any axis perpendicular to u
     opp = (1.0 + c) < 1e-9
     if np.any(opp):
-        alt = np.cross(u, np.array([1.0, 0.0, 0.0]))
-        small = np.linalg.norm(alt, axis=-1) < 1e-6
-        alt = np.where(small[..., None], np.cross(u, np.array([0.0, 1.0, 0.0])), alt)
+        alt = cross(u, np.array([1.0, 0.0, 0.0]))
+        small = norm(alt) < 1e-6
+        alt = np.where(small[..., None], cross(u, np.array([0.0, 1.0, 0.0])), alt)
         q = np.where(opp[..., None], np.concatenate([np.zeros_like(c)[..., None], alt], -1), q)
-    return normalize(q)
+    return q / norm(q)[..., None]
+
+
+def nlerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Normalised linear interpolation (cheap slerp for angles below ~90 deg)."""
+    t = np.asarray(t, dtype=float)[..., None]
+    d = dot(a, b)[..., None]
+    b = np.where(d < 0, -b, b)
+    q = a * (1.0 - t) + b * t
+    return q / norm(q)[..., None]
 
 
 def unroll(q: np.ndarray, axis: int = 0) -> np.ndarray:

@@ -300,26 +300,92 @@ def _chain_between(skel, top: int, bottom: int) -> list[int]:
     return ch[ch.index(top) + 1:]
 
 
-def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOptions, chest_ok=True):
-    """All frames at once. wpos (F,S,3) m world, wquat (F,S,4).
-    Returns local rotations (F,J,4), local translations (F,J,3) in character units, report."""
-    sk = character.skeleton
-    um = sk.units_m
-    roles = character.roles
-    F = wpos.shape[0]
-    J = sk.n
-    sites = list(cal.sites)
-    grot_T, gpos_T = _tpose_m(character)
-    tpose_local = np.asarray(character.tpose, dtype=float)
-    irep: dict = {}
+IK_BLOCK = 8192   # frames per block: the arrays of a block stay in the CPU cache
 
-    # sensor -> bone global rotation and joint target (world metres)
+
+def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOptions, chest_ok=True,
+             block: int = IK_BLOCK):
+    """All frames at once. wpos (F,S,3) m world, wquat (F,S,4).
+    Returns local rotations (F,J,4), local translations (F,J,3) in character units, report.
+
+    The sensor targets (and the foot lock, which looks along time) are made
+    for the whole take; the IK itself is frame-independent and runs on
+    blocks of `block` frames so its arrays stay in cache (a loop over a few
+    dozen blocks, not over frames)."""
+    sk = character.skeleton
+    F = wpos.shape[0]
+    irep: dict = {}
+    tg = _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep)
+    loc = np.empty((F, sk.n, 4))
+    trans = np.empty((F, sk.n, 3))
+    acc: dict = {}
+    for a in range(0, F, block):
+        b = min(F, a + block)
+        sub = {k: (v[a:b] if isinstance(v, np.ndarray) else v) for k, v in tg.items()}
+        bl, bt, brep = _ik_block(character, cal, sub, opts, chest_ok)
+        loc[a:b] = bl
+        trans[a:b] = bt
+        for k, v in brep.items():
+            acc[k] = acc.get(k, 0.0) + v * (b - a)
+    for k, v in acc.items():
+        if k.endswith("_unreach"):
+            irep.setdefault("unreachable_fraction", {})[k[:-8]] = round(v / F, 4)
+        else:
+            irep[k] = round(v / F, 3)
+    return loc, trans, irep
+
+
+def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep) -> dict:
+    """Bone rotations and joint targets from the sensors (whole take).
+
+    Retargeting (actor -> character): leg things scale about the floor origin
+    by 1/r_leg (the root travels with the leg-length ratio), the trunk's
+    targets relative to the hips by 1/r_spine; the hands relative to the
+    shoulders by 1/r_arm (in the IK, where the shoulders are known). All
+    ratios 1: the identity."""
+    F = wpos.shape[0]
+    sites = list(cal.sites)
+    roles = character.roles
+    _, gpos_T = _tpose_m(character)
+
     def bone_from(site):
         k = sites.index(site)
         g = Q.mul(wquat[:, k], Q.conj(cal.mount_rot[k]))
         p = wpos[:, k] - Q.rotate(g, np.broadcast_to(cal.mount_off[k], (F, 3)))
         return g, p
 
+    r_leg = cal.ratios.get("leg", 1.0)
+    r_sp = cal.ratios.get("spine", 1.0)
+    irep["ratios"] = dict(cal.ratios)
+    tg: dict = {}
+    tg["g_h"], tg["p_h_act"] = bone_from("hip")
+    tg["p_h"] = tg["p_h_act"] / r_leg
+    tg["g_head"], p = bone_from("head")
+    tg["p_head"] = tg["p_h"] + (p - tg["p_h_act"]) / r_sp
+    if chest_ok:
+        tg["g_c"], p = bone_from("chest")
+        tg["p_c"] = tg["p_h"] + (p - tg["p_h_act"]) / r_sp
+    for side in ("left", "right"):
+        tg[f"g_{side}_hand"], tg[f"p_{side}_wrist"] = bone_from(f"{side}_hand")
+        g_foot, p_ankle = bone_from(f"{side}_foot")
+        p_ankle = p_ankle / r_leg
+        if opts.foot_lock:
+            p_ankle, contact = _foot_lock(p_ankle, g_foot, rate_hz, gpos_T[roles[f"{side}_foot"]])
+            irep[f"{side}_foot_contact_fraction"] = round(float(contact.mean()), 4)
+        tg[f"g_{side}_foot"], tg[f"p_{side}_ankle"] = g_foot, p_ankle
+    return tg
+
+
+def _ik_block(character, cal, tg, opts, chest_ok):
+    """The IK of one block of frames (see solve_ik). Returns loc, trans, report values."""
+    sk = character.skeleton
+    um = sk.units_m
+    roles = character.roles
+    F = tg["g_h"].shape[0]
+    J = sk.n
+    grot_T, gpos_T = _tpose_m(character)
+    tpose_local = np.asarray(character.tpose, dtype=float)
+    irep: dict = {}
     G = np.full((F, J, 4), np.nan)
     P = np.full((F, J, 3), np.nan)
     done = np.zeros(J, dtype=bool)
@@ -348,20 +414,12 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
             if not done[a]:
                 fk_from(a)
 
-    # ---- root / hips
-    # retargeting (actor -> character): leg things scale about the floor origin
-    # by 1/r_leg (the root travels with the leg-length ratio), the trunk's
-    # targets relative to the hips by 1/r_spine, the hands relative to the
-    # shoulders by 1/r_arm. All ratios 1: the identity.
-    r_leg = cal.ratios.get("leg", 1.0)
     r_arm = cal.ratios.get("arm", 1.0)
     r_sp = cal.ratios.get("spine", 1.0)
-    irep["ratios"] = {"leg": r_leg, "arm": r_arm, "spine": r_sp}
+    # ---- root / hips
     hips = roles["hips"]
-    g_h, p_h_act = bone_from("hip")
-    p_h = p_h_act / r_leg
-    anc = sk.chain(hips)[:-1]
-    for a in anc:
+    g_h, p_h, p_h_act = tg["g_h"], tg["p_h"], tg["p_h_act"]
+    for a in sk.chain(hips)[:-1]:
         fk_from(a)
     # position: the hips' own position channels if it has them, else move the top-most joint that has
     movers = [j for j in sk.chain(hips) if sk.has_position(j)] or [sk.chain(hips)[0]]
@@ -389,28 +447,25 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
     # ---- spine to chest, neck to head
     chest = roles["chest"]
     head = roles["head"]
-    g_head, p_head = bone_from("head")
-    p_head = p_h + (p_head - p_h_act) / r_sp
+    g_head, p_head = tg["g_head"], tg["p_head"]
     D_head = Q.mul(g_head, Q.conj(grot_T[head]))
     if chest_ok:
-        g_c, p_c = bone_from("chest")
-        p_c = p_h + (p_c - p_h_act) / r_sp
+        g_c, p_c = tg["g_c"], tg["p_c"]
         D_c = Q.mul(g_c, Q.conj(grot_T[chest]))
     else:
         # six sensors: the chest takes a share of the hips-to-head rotation
-        D_c = Q.slerp(D_h, D_head, 0.6)
-        g_c = Q.mul(D_c, grot_T[chest])
+        D_c = Q.slerp(D_h, D_head, np.full(F, 0.6))
         p_c = None
     _bend_chain(sk, hips, chest, D_h, D_c, grot_T, gpos_T, set_global, G, P, p_c, irep, "spine")
     _bend_chain(sk, chest, head, D_c, D_head, grot_T, gpos_T, set_global, G, P, p_head, irep, "neck")
     # everything else hanging off the trunk keeps its T-pose locals until solved
     # ---- limbs
-    reach = {}
+    reach: dict = {}
     for side, sgn in (("left", 1.0), ("right", -1.0)):
         # arm
         ua, fa, hd = roles[f"{side}_upper_arm"], roles[f"{side}_forearm"], roles[f"{side}_hand"]
         cl = roles.get(f"{side}_shoulder")
-        g_hand, p_wrist = bone_from(f"{side}_hand")
+        g_hand, p_wrist = tg[f"g_{side}_hand"], tg[f"p_{side}_wrist"]
         if r_arm != 1.0 or r_sp != 1.0:
             ensure(ua)
             ua_act = p_h_act + (P[:, ua] - p_h) * r_sp
@@ -427,17 +482,13 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
                     method=opts.arm_swivel)
         # leg
         ul, ll, ft = roles[f"{side}_upper_leg"], roles[f"{side}_lower_leg"], roles[f"{side}_foot"]
-        g_foot, p_ankle = bone_from(f"{side}_foot")
-        p_ankle = p_ankle / r_leg
-        if opts.foot_lock:
-            p_ankle, contact = _foot_lock(p_ankle, g_foot, rate_hz, gpos_T[ft])
-            irep[f"{side}_foot_contact_fraction"] = round(float(contact.mean()), 4)
         ensure(ul)
-        _solve_limb(sk, ul, ll, ft, p_ankle, g_foot, grot_T, gpos_T, G, P, set_global, ensure,
-                    bend_motion=np.array([0.0, 0.0, -1.0]), kind="leg", D_body=D_h,
+        _solve_limb(sk, ul, ll, ft, tg[f"p_{side}_ankle"], tg[f"g_{side}_foot"], grot_T, gpos_T, G, P,
+                    set_global, ensure, bend_motion=np.array([0.0, 0.0, -1.0]), kind="leg", D_body=D_h,
                     twist_share=0.0, soft=opts.soft_reach_m, reach=reach, name=f"{side}_leg",
                     method=opts.leg_swivel)
-    irep["unreachable_fraction"] = {k: round(float(v), 4) for k, v in reach.items()}
+    for k, v in reach.items():
+        irep[f"{k}_unreach"] = v
     # remaining joints: T-pose locals (already in loc)
     return loc, trans, irep
 
