@@ -188,15 +188,6 @@ def _check_motion(motion: Motion, character) -> None:
         raise DataError(f"motion frame time must be positive, got {motion.frame_time}")
 
 
-def matrix_from_rt(rot: np.ndarray, pos: np.ndarray, scale=1.0) -> np.ndarray:
-    """(..., 4) (w,x,y,z), (..., 3) -> (..., 4, 4) T*R*S (row-major numpy)."""
-    m = np.zeros(rot.shape[:-1] + (4, 4))
-    m[..., :3, :3] = Q.to_matrix(rot) * np.asarray(scale)[..., None, None]
-    m[..., :3, 3] = pos
-    m[..., 3, 3] = 1.0
-    return m
-
-
 def inverse_bind_matrices(grot: np.ndarray, gpos_m: np.ndarray) -> np.ndarray:
     """Rigid world bind transforms (J,4),(J,3) metres -> (J,16) column-major
     inverse bind matrices, last row exactly (0,0,0,1)."""

@@ -190,8 +190,6 @@ class GltfAsset:
             key = self.acc(smp["input"])
             val = self.acc(smp["output"])
             interp = smp.get("interpolation", "LINEAR")
-            if interp == "CUBICSPLINE":
-                val = val.reshape(len(key), 3, -1)[:, 1]
             v = _sample(key, val, times, interp, tgt["path"] == "rotation")
             if tgt["path"] == "translation":
                 T[:, tgt["node"]] = v
@@ -274,12 +272,24 @@ class GltfAsset:
 
 
 def _sample(key: np.ndarray, val: np.ndarray, t: np.ndarray, interp: str, rot: bool) -> np.ndarray:
-    """Sample keyframes (K,), values (K, C) at times t (F,)."""
+    """Sample keyframes (K,), values (K, C) (CUBICSPLINE: (3K, C) as
+    in-tangent, value, out-tangent per key) at times t (F,), as glTF 2.0
+    defines LINEAR (slerp for rotations), STEP and CUBICSPLINE (Hermite)."""
+    cubic = interp == "CUBICSPLINE"
+    if cubic:
+        val = val.reshape(len(key), 3, -1)
+        tin, val, tout = val[:, 0], val[:, 1], val[:, 2]
     if len(key) == 1:
         return np.repeat(val[:1], len(t), 0)
     i = np.clip(np.searchsorted(key, t, side="right") - 1, 0, len(key) - 2)
     k0, k1 = key[i], key[i + 1]
     a = np.clip((t - k0) / np.where(k1 > k0, k1 - k0, 1.0), 0.0, 1.0)
+    if cubic:
+        dt = (k1 - k0)[:, None]
+        s, s2, s3 = a[:, None], a[:, None] ** 2, a[:, None] ** 3
+        v = ((2 * s3 - 3 * s2 + 1) * val[i] + (s3 - 2 * s2 + s) * dt * tout[i]
+             + (-2 * s3 + 3 * s2) * val[i + 1] + (s3 - s2) * dt * tin[i + 1])
+        return v / np.linalg.norm(v, axis=-1, keepdims=True) if rot else v
     if interp == "STEP":
         return np.where((t >= k1)[:, None], val[i + 1], val[i])
     if rot:

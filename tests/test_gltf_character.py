@@ -341,3 +341,25 @@ def test_robot_floor_is_under_its_soles(robot):
     assert 0.03 < ah["left"] < 0.06 and abs(ah["left"] - ah["right"]) < 1e-3
     _, P = ch.tpose_fk()
     assert ch.floor_y < P[ch.roles["left_foot"], 1] - 0.03
+
+
+@pytest.mark.parametrize("interp", ["LINEAR", "STEP", "CUBICSPLINE"])
+def test_evaluator_samples_each_interpolation(tmp_path, interp):
+    """GltfAsset (the preview's glTF evaluator): a node translated 0 -> 1 m in x over 1 s."""
+    from mocap7.gltf import Packer
+    tree = {"asset": {"version": "2.0"}, "nodes": [{"name": "n"}], "scenes": [{"nodes": [0]}]}
+    pk = Packer(tree)
+    key = pk.accessor(np.array([0.0, 1.0]), "<f4", minmax=True)
+    v = np.array([[0.0, 0, 0], [1.0, 0, 0]])
+    if interp == "CUBICSPLINE":
+        v = np.stack([np.zeros(3), v[0], np.zeros(3), np.zeros(3), v[1], np.zeros(3)])
+    out = pk.accessor(v, "<f4")
+    tree["animations"] = [{"samplers": [{"input": key, "output": out, "interpolation": interp}],
+                           "channels": [{"sampler": 0, "target": {"node": 0, "path": "translation"}}]}]
+    blob = pk.blob()
+    tree["buffers"] = [{"byteLength": len(blob)}]
+    a = GltfAsset(tree, [blob])
+    x = a.world_matrices(0, np.array([0.0, 0.25, 1.0]))[:, 0, 0, 3]
+    # cubic Hermite with zero tangents: 3 s^2 - 2 s^3
+    want = {"LINEAR": [0, 0.25, 1], "STEP": [0, 0, 1], "CUBICSPLINE": [0, 0.15625, 1]}[interp]
+    np.testing.assert_allclose(x, want, atol=1e-6)
