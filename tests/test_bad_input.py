@@ -48,17 +48,22 @@ ROOT Hips
  {
   OFFSET 0 20 0
   CHANNELS 3 Zrotation Xrotation Yrotation
-  JOINT Neck
+  JOINT Chest
   {
-   OFFSET 0 30 0
+   OFFSET 0 15 0
    CHANNELS 3 Zrotation Xrotation Yrotation
-   JOINT Head
+   JOINT Neck
    {
-    OFFSET 0 10 0
+    OFFSET 0 15 0
     CHANNELS 3 Zrotation Xrotation Yrotation
-    End Site
+    JOINT Head
     {
-     OFFSET 0 15 0
+     OFFSET 0 10 0
+     CHANNELS 3 Zrotation Xrotation Yrotation
+     End Site
+     {
+      OFFSET 0 15 0
+     }
     }
    }
   }
@@ -105,7 +110,7 @@ ROOT Hips
 MOTION
 Frames: 2
 Frame Time: 0.0333333333
-""" + "0 90 0 " + "0 " * 21 + "\n" + "0 90 0 " + "0 " * 21 + "\n"
+""" + ("0 90 0 " + "0 " * 33 + "\n") * 2          # 6 + 10 x 3 = 36 channels
 
 
 def _newer_log() -> bytes:
@@ -146,6 +151,8 @@ def _inputs(d: pathlib.Path) -> None:
     mlines[3] = " ".join(mlines[3].split()[:-4]) + "\n"
     (d / "short_frame.bvh").write_text(head + "MOTION" + "".join(mlines))
     (d / "noarms.bvh").write_text(NOARMS_BVH)
+    from mocap7.solve import solve_take
+    solve_take(str(FIX / "walk_normal.m7"), str(d / "default.bvh"))        # the default character's skeleton
     (d / "bad.csv").write_text("time,site,x,y,z,qw,qx,qy,qz\n0,hip,abc,0,0,1,0,0,0\n")
     (d / "existing.m7").write_bytes(good)
     (d / "list.txt").write_text("good.m7\n")
@@ -239,7 +246,7 @@ CASES = [
     # evaluate
     ("evaluate-nonexistent", ["evaluate", "missing.bvh", "truth.bvh"], 4, "missing.bvh", False),
     ("evaluate-broken-hierarchy", ["evaluate", "broken_hierarchy.bvh", "truth.bvh"], 4, "broken_hierarchy", False),
-    ("evaluate-other-skeleton", ["evaluate", "noarms.bvh", "truth.bvh"], 4, None, False),
+    ("evaluate-other-skeleton", ["evaluate", "default.bvh", "truth.bvh"], 4, "different skeletons", False),
     ("evaluate-bad-max", ["evaluate", "truth.bvh", "truth.bvh", "--max", "mpjpe=x"], 2, "--max", False),
     ("evaluate-from-past-end", ["evaluate", "truth.bvh", "truth.bvh", "--from", "1000"], 4, None, False),
     # solve
@@ -262,7 +269,8 @@ CASES = [
     ("solve-character-missing", ["solve", "good.m7", "-o", "out.bvh", "--character", "hero.bvh"], 4,
      "hero.bvh", False),
     ("solve-unwritable-dir", ["solve", "good.m7", "-o", "nodir/out.bvh"], 5, "nodir", False),
-    ("solve-output-is-dir-file", ["solve", "good.m7", "-o", "dir.m7/x.fbx"], 2, "x.fbx", False),
+    ("solve-report-is-a-directory", ["solve", "good.m7", "-o", "out.bvh", "--report", "dir.m7"], 5, "dir.m7",
+     False),
     ("solve-unknown-format", ["solve", "good.m7", "-o", "out.fbx"], 2, "out.fbx", False),
     # a bad option value, but exit 4 (CalibrationError) today rather than 2
     ("solve-bad-calibration", ["solve", "good.m7", "-o", "out.bvh", "--calibration", "later"], 4, "later", False),
