@@ -6,7 +6,7 @@ MOCAP7  := $(BIN)/mocap7
 STAMP   := $(VENV)/.installed
 SHARED  ?= ../shared
 
-.PHONY: install demo test test-fast node bench-accuracy bench-speed test-blender clean
+.PHONY: install demo test test-fast check node bench-accuracy bench-speed test-blender clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY) on PATH"; exit 1; }
@@ -35,6 +35,10 @@ test: install node
 
 test-fast: install
 	$(BIN)/python -m pytest -q -p no:cacheprovider -m "not slow"
+
+# CI gate: solve every fixture with a NAME.expect.json and compare with its bounds (docs/cli.md#check).
+check: install
+	$(MOCAP7) check fixtures/
 
 bench-accuracy: install
 	$(BIN)/python bench/accuracy.py --shared $(SHARED)
