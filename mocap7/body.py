@@ -221,7 +221,7 @@ def _generic(character, P, b: _Builder, scale: float) -> None:
                           [(0.0, {j: 1.0}), (L, {j: 1.0})], [1.0, 0, 0], _STEP_M * scale)
 
 
-_CORE = ["hips", "neck", "head"] + [f"{s}_{r}" for s in ("left", "right")
+_CORE = ["hips", "head"] + [f"{s}_{r}" for s in ("left", "right")
                                     for r in ("upper_arm", "forearm", "hand", "upper_leg", "lower_leg", "foot")]
 
 
@@ -250,7 +250,10 @@ def _human(character, P, roles, b: _Builder) -> Body:
         floor = None
     R = roles
     X, Y, Z = np.eye(3)
-    hips, neck, head = R["hips"], R["neck"], R["head"]
+    hips, head = R["hips"], R["head"]
+    neck = R.get("neck")
+    if neck is None:      # optional role: the head's parent stands in
+        neck = int(skel.parents[head]) if skel.parents[head] >= 0 else head
     # scale: a 1.75 m person has about 1.50 m from ankle to head joint
     ankle_y = 0.5 * (P[R["left_foot"], 1] + P[R["right_foot"], 1])
     k = float(np.clip((P[head, 1] - ankle_y) / 1.50, 0.2, 5.0))
