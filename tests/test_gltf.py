@@ -463,3 +463,15 @@ def test_body_soles_stand_on_the_characters_floor():
     floor = ch.floor_y * ch.skeleton.units_m
     low = b.positions[:, 1].min()
     assert floor <= low < floor + 0.01, f"soles at {low:.3f} m, floor at {floor:.3f} m"
+
+
+def test_body_without_optional_roles_is_still_a_person():
+    """spine, neck, shoulders and toes are optional roles: the body is the
+    human one without them, not the capsule fallback."""
+    ch = humanoid()
+    full = make_body(ch).positions.shape[0]
+    for r in ("neck", "spine", "left_shoulder", "right_shoulder", "left_toes", "right_toes"):
+        ch.roles.pop(r)
+    b = make_body(ch)
+    assert b.positions.shape[0] == full
+    assert 1.6 < b.positions[:, 1].max() < 1.9
