@@ -62,6 +62,10 @@ def atomic_output(path: str, force: bool = True) -> Iterator[BinaryIO]:
         fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=d)
     except OSError as e:
         raise OutputError(f"{path}: cannot write ({_describe_oserror(e)})") from None
+    um = os.umask(0)   # mkstemp makes 0600; an output gets the usual 0666 & ~umask
+    os.umask(um)
+    with contextlib.suppress(OSError):
+        os.fchmod(fd, 0o666 & ~um)
     ok = False
     try:
         with os.fdopen(fd, "wb") as f:
