@@ -475,3 +475,12 @@ def test_body_without_optional_roles_is_still_a_person():
     b = make_body(ch)
     assert b.positions.shape[0] == full
     assert 1.6 < b.positions[:, 1].max() < 1.9
+
+
+def test_outputs_have_the_usual_permissions(tmp_path):
+    ch = humanoid()
+    write_gltf(str(tmp_path / "p.gltf"), synthetic_motion(ch, 3), ch)
+    um = os.umask(0)
+    os.umask(um)
+    for f in ("p.gltf", "p.bin"):
+        assert (tmp_path / f).stat().st_mode & 0o777 == 0o666 & ~um, f"{f} is not readable as usual"
