@@ -374,6 +374,18 @@ def find_roles(skel: Skeleton, maps: dict[str, str] | None = None, required: boo
             c = lowest_common_ancestor(skel, ends)
             if c >= 0 and c not in used:
                 setr("hips", c)
+    # a joint named hips that does not carry the legs (RobotExpressive's
+    # 'Hips' hangs beside its thighs under 'Body'): the hips are where legs
+    # and spine meet, and the named one becomes a joint of the spine
+    hips, chest = roles.get("hips"), roles.get("chest")
+    uls = [roles.get(s + "_upper_leg") for s in ("left", "right")]
+    if ("hips" not in maps and hips is not None and chest is not None and None not in uls
+            and not all(_is_ancestor(skel, hips, u) for u in uls)):
+        c = lowest_common_ancestor(skel, uls + [chest])
+        if c >= 0 and c not in used and _is_ancestor(skel, c, hips):
+            used.discard(hips)
+            roles["hips"] = c
+            used.add(c)
     hips, chest, head = roles.get("hips"), roles.get("chest"), roles.get("head")
     if hips is not None and chest is not None and "spine" not in roles:
         between = path_between(skel, hips, chest)[1:-1]

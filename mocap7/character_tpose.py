@@ -66,6 +66,9 @@ SNAP_DEG = 6.0
 REST_BEND_DEG = 8.0
 #: At most this many frames of a character file's own motion are read for its hinges and feet.
 MAX_LEARN_FRAMES = 30000
+#: In an upright rest, a trunk bone that turns more than this from the line
+#: to the chest (head) is not aimed itself: its joint aims at the chain's end.
+KINK_DEG = 45.0
 #: A planted foot: its ankle moves slower than this (m/s).
 STILL_M_PER_S = 0.06
 #: A character file's own motion overrides a clip-learned profile's flat foot
@@ -466,6 +469,14 @@ def tpose_rotations(skel: Skeleton, roles: dict[str, int], motion=None, hints: d
                          for k in skel.chain(roles[s_ + "upper_leg"]))
     for i, j in enumerate(full):
         d = first_away(j, full[i + 1:]) if i + 1 < len(full) else end_world(j)
+        # in an upright rest (where its shape means something), a trunk joint
+        # whose next joint kinks away from where the chain goes
+        # (RobotExpressive's 'Hips' hangs below 'Body'): aim at the chain's end
+        end = chest if j in spine_path[:-1] else head
+        if upright and j != end:
+            w = p0[end] - p0[j]
+            if np.linalg.norm(w) > 0 and (d is None or _unit(d) @ _unit(w) < np.cos(np.radians(KINK_DEG))):
+                d = w
         lat = lat_hips if (j == hips and not legs_off_spine) else lat_chest
         rule[j] = ("aim_twist", d, Y, lat, X)
     for side, sx in (("left", 1.0), ("right", -1.0)):

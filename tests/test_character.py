@@ -163,9 +163,10 @@ def rig(conv: str) -> tuple[Skeleton, dict[str, str]]:
     elif conv == "robot":
         # RobotExpressive-like game rig: feet and pole targets under the root
         # bone, palms under the forearm, a control joint 'HandL' elsewhere
+        # (and, like it, thighs on 'Body' beside a 'Hips' that carries only the spine)
         add("Bone", None, np.zeros(3))
-        add("Body", "Bone", _mid(np.zeros(3), P("hips"), 0.9))
-        add("Hips", "Body", P("hips"), "hips")
+        add("Body", "Bone", P("hips"), "hips")
+        add("Hips", "Body", P("hips") + [0, -4, 0])      # below Body: a kink in the trunk
         add("Abdomen", "Hips", P("spine"), "spine")
         add("Torso", "Abdomen", P("chest"), "chest")
         add("Neck", "Torso", P("neck"), "neck")
@@ -183,7 +184,7 @@ def rig(conv: str) -> tuple[Skeleton, dict[str, str]]:
             add(f"Ring1{S}", f"Palm3{S}", P(f"{s}_hand") + [sx * 6, 0, -2.5])
             add(f"Thumb{S}", f"LowerArm{S}", P(f"{s}_hand") + [0, 0, 2])
             add(f"Thumb2{S}", f"Thumb{S}", P(f"{s}_hand") + [sx * 2, 0, 5])
-            add(f"UpperLeg{S}", "Hips", P(f"{s}_upper_leg"), f"{s}_upper_leg")
+            add(f"UpperLeg{S}", "Body", P(f"{s}_upper_leg"), f"{s}_upper_leg")
             add(f"LowerLeg{S}", f"UpperLeg{S}", P(f"{s}_lower_leg"), f"{s}_lower_leg")
             add(f"Foot{S}", "Bone", P(f"{s}_foot"), f"{s}_foot")
             add(f"PoleTarget{S}", "Bone", P(f"{s}_lower_leg") + [0, 0, 30])
@@ -767,3 +768,16 @@ def test_rigify_deform_bones_win_over_helper_copies():
     s2 = build(J)
     roles = find_roles(s2)
     assert {r: s2.names[j] for r, j in roles.items()} == {r: "DEF-" + n.replace("Armature|", "") for r, n in exp.items()}
+
+
+def test_a_trunk_kink_is_not_flipped():
+    """RobotExpressive's 'Hips' hangs a little below 'Body' (the hips role):
+    aiming Body's first bone up would turn the pelvis upside down; Body aims
+    at the chest instead and 'Hips' stays below it."""
+    skel, _ = rig("robot")
+    ch = character_from_skeleton(skel)
+    g, p = ch.tpose_fk()
+    body, hips = skel.names.index("Body"), skel.names.index("Hips")
+    assert ch.roles["hips"] == body
+    assert p[hips, 1] == pytest.approx(p[body, 1] - 4, abs=1e-6)
+    assert np.degrees(Q.angle(ch.tpose[body])) < 1e-6

@@ -214,6 +214,9 @@ def test_robot_expressive_roles_and_tpose(shared):
     assert r["left_foot"] == "FootL" and r["right_foot"] == "FootR"       # under the root bone
     assert skel.parents[ch.roles["left_hand"]] == ch.roles["left_forearm"]  # a palm, not HandL
     assert r["chest"] in ("Torso", "Torso_1") and r["spine"] == "Abdomen" and r["head"] == "Head"
+    # its thighs hang off 'Body', beside 'Hips': the hips role is where legs and spine meet
+    assert r["hips"] == "Body"
+    assert skel.names.index("Hips") in ch.spine_chain()
     g, p = ch.tpose_fk()
     R = ch.roles
     for side, sx in (("left", 1), ("right", -1)):
