@@ -239,21 +239,31 @@ def from_euler(angles: np.ndarray, order: str) -> np.ndarray:
     return q
 
 
+def _mat_elem(q: np.ndarray, a: int, b: int) -> np.ndarray:
+    """One element m[a, b] of the rotation matrix of q, without building the matrix."""
+    w, v = q[..., 0], (q[..., 1], q[..., 2], q[..., 3])
+    if a == b:
+        o1, o2 = [v[i] for i in range(3) if i != a]
+        return 1.0 - 2.0 * (o1 * o1 + o2 * o2)
+    c = 3 - a - b                      # the third axis
+    sign = 1.0 if (b - a) % 3 == 1 else -1.0
+    return 2.0 * (v[a] * v[b] - sign * w * v[c])
+
+
 def to_euler(q: np.ndarray, order: str) -> np.ndarray:
     """Inverse of from_euler for any of the six Tait-Bryan orders (radians)."""
-    m = to_matrix(q)
     i, j, k = ("XYZ".index(c) for c in order)
     # sign of the permutation (i, j, k)
     sign = 1.0 if (j - i) % 3 == 1 else -1.0
     # R = R_i(a) R_j(b) R_k(c): m[i,k] = sign * sin(b)
-    sb = np.clip(sign * m[..., i, k], -1.0, 1.0)
+    sb = np.clip(sign * _mat_elem(q, i, k), -1.0, 1.0)
     b = np.arcsin(sb)
-    a = np.arctan2(-sign * m[..., j, k], m[..., k, k])
-    c = np.arctan2(-sign * m[..., i, j], m[..., i, i])
+    a = np.arctan2(-sign * _mat_elem(q, j, k), _mat_elem(q, k, k))
+    c = np.arctan2(-sign * _mat_elem(q, i, j), _mat_elem(q, i, i))
     # gimbal lock: cos(b) ~ 0 -> put everything in a
     lock = np.abs(sb) > 1.0 - 1e-10
     if np.any(lock):
-        a_l = np.arctan2(sign * m[..., k, j], m[..., j, j])
+        a_l = np.arctan2(sign * _mat_elem(q, k, j), _mat_elem(q, j, j))
         a = np.where(lock, a_l, a)
         c = np.where(lock, 0.0, c)
     return np.stack([a, b, c], axis=-1)
