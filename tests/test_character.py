@@ -635,7 +635,7 @@ def test_bvh_character_loads_and_measures(tmp_path):
     assert isinstance(ch, Character) and ch.source == path
     assert ch.height_m == pytest.approx(1.75, abs=0.01)
     assert ch.skeleton.names[ch.roles["chest"]] == "mixamorig:Spine2"
-    assert np.abs(ch.tpose - Q.IDENTITY).max() < 1e-6 or np.allclose(np.abs(ch.tpose[:, 0]), 1, atol=1e-6)
+    assert np.abs(ch.tpose - Q.IDENTITY).max() < 1e-6       # its zero pose already is the T-pose
 
 
 def test_signature_ignores_offsets_but_not_names():
