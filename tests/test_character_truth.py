@@ -225,3 +225,15 @@ def test_robot_expressive_roles_and_tpose(shared):
         leg = p[R[side + "_lower_leg"]] - p[R[side + "_upper_leg"]]
         assert -leg[1] > 0.999 * np.linalg.norm(leg)                # straight down
     assert p[R["head"], 1] > p[R["chest"], 1] > p[R["hips"], 1]
+
+
+def test_exported_bandai_character_keeps_its_tpose(shared, tmp_path):
+    from mocap7.character import character_to_dict
+    clip = shared("data", "bandai-namco-1", "dataset-1_walk_normal_001.bvh")
+    ch = load_character(str(clip))
+    p = tmp_path / "bandai.json"
+    p.write_text(json.dumps(character_to_dict(ch)))
+    ch2 = load_character(str(p))
+    assert ch2.roles == ch.roles
+    assert np.abs(ch2.tpose_fk()[1] - ch.tpose_fk()[1]).max() < 1e-4
+    assert ch2.floor_y == pytest.approx(ch.floor_y, abs=1e-3)
