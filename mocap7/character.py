@@ -115,9 +115,12 @@ class Character:
     @property
     def floor_y(self) -> float:
         """Height of the floor in tpose_fk coordinates (skeleton units): from
-        the rig profile's flat-stance ankle height where known, else the
+        a character file's own "floor_y", else the rig profile's (or the
+        file's own motion's) flat-stance ankle height where known, else the
         lowest point of the feet (toes, joints below them, end sites) in the
         T-pose."""
+        if isinstance(self.info.get("floor_y"), (int, float)):
+            return float(self.info["floor_y"])
         p = self._pos()
         prof = self.info.get("profile") or {}
         ah = prof.get("ankle_height") or {}
@@ -312,8 +315,14 @@ def character_from_dict(d: dict, source: str = "JSON") -> Character:
     tpose = np.array(rest) if tp == "rest" else None
     if tp not in ("rest", "rule"):
         raise DataError(f"{source}: 'tpose' must be \"rest\" or \"rule\", got {tp!r}")
-    return character_from_skeleton(skel, name=str(d.get("name", "")), source=source, maps=roles_given,
-                                   tpose=tpose)
+    ch = character_from_skeleton(skel, name=str(d.get("name", "")), source=source, maps=roles_given,
+                                 tpose=tpose)
+    if d.get("floor_y") is not None:
+        try:
+            ch.info["floor_y"] = float(d["floor_y"])
+        except (TypeError, ValueError):
+            raise DataError(f"{source}: floor_y must be a number") from None
+    return ch
 
 
 def character_to_dict(ch: Character, tpose_rule: bool = False) -> dict:
@@ -332,8 +341,12 @@ def character_to_dict(ch: Character, tpose_rule: bool = False) -> dict:
             jd["end"] = [round(float(x), 6) for x in s.end_sites[j]]
         joints.append(jd)
     units = {v: k for k, v in _UNITS.items()}.get(s.units_m, s.units_m)
-    return {"format": "mocap7-character", "version": 1, "name": ch.name, "units": units,
-            "tpose": "rule" if tpose_rule else "rest", "joints": joints}
+    out = {"format": "mocap7-character", "version": 1, "name": ch.name, "units": units,
+           "tpose": "rule" if tpose_rule else "rest"}
+    if not tpose_rule:
+        out["floor_y"] = round(ch.floor_y, 6)
+    out["joints"] = joints
+    return out
 
 
 _DEFAULT_CACHE: dict = {}
@@ -377,8 +390,11 @@ def load_character(spec: str | None, maps: dict[str, str] | None = None, map_fil
             raise DataError(f"{spec}: not a JSON character file ({e})") from None
         ch = character_from_dict(d, source=spec)
         if m:
+            floor = ch.info.get("floor_y")
             ch = character_from_skeleton(ch.skeleton, ch.name, spec, maps={**ch_roles_names(ch), **m},
                                          tpose=ch.tpose)
+            if floor is not None:
+                ch.info["floor_y"] = floor
         return ch
     check_input_path(spec, "character file")
     if ext != ".bvh":

@@ -227,13 +227,16 @@ def test_robot_expressive_roles_and_tpose(shared):
     assert p[R["head"], 1] > p[R["chest"], 1] > p[R["hips"], 1]
 
 
-def test_exported_bandai_character_keeps_its_tpose(shared, tmp_path):
+@pytest.mark.parametrize("parts", [("bandai-namco-1", "dataset-1_walk_normal_001.bvh"),
+                                   ("captures", "dataset-1_dash_normal_001.truth.bvh")])
+def test_exported_bandai_character_keeps_its_tpose(shared, tmp_path, parts):
     from mocap7.character import character_to_dict
-    clip = shared("data", "bandai-namco-1", "dataset-1_walk_normal_001.bvh")
+    clip = shared("data", *parts)
     ch = load_character(str(clip))
     p = tmp_path / "bandai.json"
     p.write_text(json.dumps(character_to_dict(ch)))
     ch2 = load_character(str(p))
     assert ch2.roles == ch.roles
     assert np.abs(ch2.tpose_fk()[1] - ch.tpose_fk()[1]).max() < 1e-4
-    assert ch2.floor_y == pytest.approx(ch.floor_y, abs=1e-3)
+    # the dash stands on its own feet (not the profile's): the floor goes along
+    assert ch2.floor_y == pytest.approx(ch.floor_y, abs=1e-4)
