@@ -69,7 +69,7 @@ def two_bone(base: np.ndarray, target: np.ndarray, L1: float, L2: float,
     b = _unit(b)
     mid = base + L1 * (cos_a[:, None] * u + sin_a[:, None] * b)
     end = base + de[:, None] * u
-    return mid, end, psi, d / dmax
+    return mid, end, psi, d / dmax, Q.cross(b, u)
 
 
 def frame_rotation(a_from: np.ndarray, b_from: np.ndarray, a_to: np.ndarray, b_to: np.ndarray) -> np.ndarray:
@@ -94,26 +94,17 @@ def frame_rotation(a_from: np.ndarray, b_from: np.ndarray, a_to: np.ndarray, b_t
     return Q.mul(tw, q1)
 
 
-def limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T):
+def limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T, normal):
     """World-space deltas of the two bones of a limb from their T-pose.
 
     base, mid, end: (F, 3) solved joint positions; dir1_T, dir2_T: (3,) the
     T-pose directions of the upper and lower bone; hinge_T: (3,) the limb's
     hinge axis in the T-pose (the positive-flexion axis: rotating dir1_T
-    about it moves the lower bone the way the joint bends).
+    about it moves the lower bone the way the joint bends); normal: (F, 3)
+    the limb plane's normal from `two_bone` (equal to (mid-base) x (end-mid)
+    normalised when bent, and still defined when the limb is straight, so a
+    limb passing through full extension does not flip).
     Returns D1, D2 (F, 4): G_bone = D * G_bone_T."""
-    d1 = mid - base
-    d2 = end - mid
-    n = Q.cross(d1, d2)
-    nn = np.linalg.norm(n, axis=-1, keepdims=True)
-    # straight limb: keep the normal from the bend direction implied by geometry
-    # (the caller passes the solved positions, which are never exactly straight
-    # unless the target is out of reach; then fall back to the hinge rotated
-    # with the upper bone's swing)
-    swing1 = Q.between(np.broadcast_to(dir1_T, d1.shape), d1)
-    n_fallback = Q.rotate(swing1, np.broadcast_to(hinge_T, d1.shape))
-    w = np.clip(nn / (1e-3 * np.linalg.norm(d1, axis=-1, keepdims=True) * np.linalg.norm(d2, axis=-1, keepdims=True) + 1e-30), 0, 1)
-    n = _unit(n) * w + n_fallback * (1 - w)
-    D1 = frame_rotation(dir1_T, hinge_T, d1, n)
-    D2 = frame_rotation(dir2_T, hinge_T, d2, n)
+    D1 = frame_rotation(dir1_T, hinge_T, mid - base, normal)
+    D2 = frame_rotation(dir2_T, hinge_T, end - mid, normal)
     return D1, D2

@@ -243,8 +243,9 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True) -> C.
         mount_rot[k] = Q.mul(Q.conj(grot_T[j]), cal_q[k])
     # floor: the character's own floor (its T-pose as defined) unless its feet are below y = 0,
     # scaled with the actor's legs
-    foot_low = _lowest_foot_point(character, gpos_T)
-    dy = -min(0.0, foot_low) * r_used[0]
+    floor = character.floor_y * character.skeleton.units_m if hasattr(character, "floor_y") else \
+        min(0.0, _lowest_foot_point(character, gpos_T))
+    dy = -floor * r_used[0]
     t_wt = -c + np.array([0.0, dy, 0.0])
     actor = {"height_m": float(character.height_m * r_used[0]) if hasattr(character, "height_m") else 0.0,
              "leg_ratio_measured": float(r_fit[0]), "arm_ratio_measured": float(r_fit[1]),
@@ -594,9 +595,9 @@ def _solve_limb(sk, a, b, c, target, g_end, grot_T, gpos_T, G, P, set_global, en
         pole = Q.rotate(D_body, np.broadcast_to(np.array([0.0, 0.0, 1.0]), (F, 3)))     # knees forward
     pole = pole - np.sum(pole * u, -1, keepdims=True) * u
     bend = w * _unit(bend_n) + (1 - w) * _unit(pole)
-    mid, end, psi, ratio = ik.two_bone(base, target, L1, L2, bend, soft=soft, min_angle=np.radians(25))
+    mid, end, psi, ratio, normal = ik.two_bone(base, target, L1, L2, bend, soft=soft, min_angle=np.radians(25))
     reach[name] = float(np.mean(ratio > 1.0))
-    D1, D2 = ik.limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T)
+    D1, D2 = ik.limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T, normal)
     if twist_share:
         W = Q.mul(Q.conj(D2), D_end)
         _, tw = Q.swing_twist(W, dir2_T)
@@ -638,8 +639,8 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, bend_
     costs = np.empty((K, F))
     for i, ph in enumerate(phis):
         bd = np.cos(ph) * a + np.sin(ph) * b
-        mid, end, _, _ = ik.two_bone(base, target, L1, L2, bd, soft=soft, min_angle=np.radians(25))
-        _, D2 = ik.limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T)
+        mid, end, _, _, nrm = ik.two_bone(base, target, L1, L2, bd, soft=soft, min_angle=np.radians(25))
+        _, D2 = ik.limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T, nrm)
         W = Q.mul(Q.conj(D2), D_end)
         rv = Q.to_rotvec(W)
         comp = rv @ axes.T

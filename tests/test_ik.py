@@ -19,7 +19,7 @@ def _targets(n, lo=0.05, hi=0.54):
 def test_reaches_every_reachable_target_exactly():
     base, tgt = _targets(500)
     bend = rng.normal(size=(500, 3))
-    mid, end, psi, ratio = ik.two_bone(base, tgt, L1, L2, bend, soft=0.0, min_angle=0.0)
+    mid, end, psi, ratio, _ = ik.two_bone(base, tgt, L1, L2, bend, soft=0.0, min_angle=0.0)
     assert np.allclose(end, tgt, atol=1e-9)
     assert np.allclose(np.linalg.norm(mid - base, axis=-1), L1)
     assert np.allclose(np.linalg.norm(end - mid, axis=-1), L2)
@@ -32,7 +32,7 @@ def test_swivel_follows_the_bend_direction():
     """The middle joint lies in the plane of the axis and the bend direction, on its side."""
     base, tgt = _targets(300, 0.2, 0.5)
     bend = rng.normal(size=(300, 3))
-    mid, _, _, _ = ik.two_bone(base, tgt, L1, L2, bend)
+    mid, _, _, _, _ = ik.two_bone(base, tgt, L1, L2, bend)
     u = tgt / np.linalg.norm(tgt, axis=-1, keepdims=True)
     perp = mid - np.sum(mid * u, -1, keepdims=True) * u
     b = bend - np.sum(bend * u, -1, keepdims=True) * u
@@ -44,11 +44,11 @@ def test_known_swivel_angle_from_a_known_normal():
     # limb along +X, bend towards +Z: the elbow sits at -Z... no: the middle joint goes to +Z side
     base = np.zeros((1, 3))
     tgt = np.array([[0.4, 0.0, 0.0]])
-    mid, _, _, _ = ik.two_bone(base, tgt, L1, L2, np.array([[0.0, 0.0, 1.0]]))
+    mid, _, _, _, _ = ik.two_bone(base, tgt, L1, L2, np.array([[0.0, 0.0, 1.0]]))
     assert mid[0, 1] == pytest.approx(0.0, abs=1e-12)
     assert mid[0, 2] > 0
     # rotate the bend direction by 90 deg about the axis: the joint follows by 90 deg
-    mid2, _, _, _ = ik.two_bone(base, tgt, L1, L2, np.array([[0.0, 1.0, 0.0]]))
+    mid2, _, _, _, _ = ik.two_bone(base, tgt, L1, L2, np.array([[0.0, 1.0, 0.0]]))
     assert mid2[0, 2] == pytest.approx(0.0, abs=1e-12)
     assert mid2[0, 1] == pytest.approx(mid[0, 2])
 
@@ -59,11 +59,13 @@ def test_smooth_at_and_past_full_extension():
     tgt = np.stack([d, np.zeros_like(d), np.zeros_like(d)], -1)
     base = np.zeros_like(tgt)
     bend = np.tile([0.0, 0.0, 1.0], (d.size, 1))
-    mid, end, psi, ratio = ik.two_bone(base, tgt, L1, L2, bend, soft=0.01)
+    mid, end, psi, ratio, nrm = ik.two_bone(base, tgt, L1, L2, bend, soft=0.01)
     step = np.linalg.norm(np.diff(mid, axis=0), axis=-1)
     assert step.max() < 5 * np.median(step) + 1e-6   # continuous
     assert np.all(np.diff(psi) >= -1e-12)             # opens monotonically
     assert psi[-1] > np.radians(170)                   # nearly straight far past reach
+    # the limb's plane does not flip through full extension
+    assert np.all(np.sum(nrm[1:] * nrm[:-1], -1) > 0.999)
     assert np.all(np.linalg.norm(end, axis=-1) <= L1 + L2 + 1e-12)   # never overstretched
     # below the soft zone the target is met exactly
     inside = d < L1 + L2 - 0.01
@@ -72,7 +74,7 @@ def test_smooth_at_and_past_full_extension():
 
 def test_joint_limits_no_hyperextension_no_folding():
     base, tgt = _targets(400, 0.0, 0.8)
-    mid, end, psi, _ = ik.two_bone(base, tgt, L1, L2, rng.normal(size=(400, 3)), soft=0.005,
+    mid, end, psi, _, _ = ik.two_bone(base, tgt, L1, L2, rng.normal(size=(400, 3)), soft=0.005,
                                    min_angle=np.radians(25))
     assert np.all(psi <= np.pi + 1e-12)          # interior angle: straight at most, never bent backwards
     assert np.all(psi >= np.radians(25) - 1e-9)  # folds no tighter than the limit
@@ -81,11 +83,14 @@ def test_joint_limits_no_hyperextension_no_folding():
 def test_limb_rotations_carry_the_t_pose_bones_onto_the_solved_ones():
     base, tgt = _targets(200, 0.2, 0.5)
     bend = rng.normal(size=(200, 3))
-    mid, end, _, _ = ik.two_bone(base, tgt, L1, L2, bend)
+    mid, end, _, _, nrm = ik.two_bone(base, tgt, L1, L2, bend)
     dir1 = np.array([1.0, 0, 0])
     dir2 = np.array([1.0, 0, 0])
     hinge = np.array([0.0, -1.0, 0])   # left elbow of a T-pose facing +Z
-    D1, D2 = ik.limb_rotations(base, mid, end, dir1, dir2, hinge)
+    # the plane normal two_bone gives is the bent limb's own normal
+    n_pos = np.cross(mid - base, end - mid)
+    assert np.allclose(nrm, n_pos / np.linalg.norm(n_pos, axis=-1, keepdims=True))
+    D1, D2 = ik.limb_rotations(base, mid, end, dir1, dir2, hinge, nrm)
     assert np.allclose(Q.rotate(D1, np.broadcast_to(dir1 * L1, (200, 3))), mid - base, atol=1e-9)
     assert np.allclose(Q.rotate(D2, np.broadcast_to(dir2 * L2, (200, 3))), end - mid, atol=1e-9)
     # both bones share the hinge axis: a hinge joint, no twist between them
