@@ -12,7 +12,7 @@ win over everything.
 Names are compared after normalisation (`normalize_name`): case folded,
 namespace prefixes cut (`mixamorig:`, `Armature|`, a prefix every joint
 shares such as `Character1_`), a few rig prefixes dropped (`DEF-`, `Bip01 `,
-`b_`, `j_`...) and every separator removed, so `forearm.L`, `ForeArm_L`,
+`b_`, `j_`, VRoid's `J_Bip_C_`...) and every separator removed, so `forearm.L`, `ForeArm_L`,
 `FOREARM-L` and `ForeArmL` are one key.
 """
 from __future__ import annotations
@@ -92,8 +92,10 @@ def normalize_name(name: str, prefix: str = "") -> str:
     n = _NS.sub("", name)
     if prefix and n.startswith(prefix) and len(n) > len(prefix):
         n = n[len(prefix):]
-    n2 = _RIG_PREFIX.sub("", n)
-    if n2:
+    for _ in range(3):              # VRoid's J_Bip_C_Hips: three prefixes
+        n2 = _RIG_PREFIX.sub("", n, count=1)
+        if not n2 or n2 == n:
+            break
         n = n2
     return _NON_ALNUM.sub("", n.lower())
 

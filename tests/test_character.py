@@ -251,13 +251,32 @@ def rig(conv: str) -> tuple[Skeleton, dict[str, str]]:
             add(f"{S}ForearmBend", f"{S}ShldrTwist", P(f"{s}_forearm"), f"{s}_forearm")
             add(f"{S}ForearmTwist", f"{S}ForearmBend", _mid(P(f"{s}_forearm"), P(f"{s}_hand")))
             add(f"{S}Hand", f"{S}ForearmTwist", P(f"{s}_hand"), f"{s}_hand")
+    elif conv == "vroid":
+        # VRoid / VRM exports: J_Bip_C_*, J_Bip_L_*, with hair and adjust bones beside
+        add("Root", None, np.zeros(3))
+        add("J_Bip_C_Hips", "Root", P("hips"), "hips")
+        add("J_Bip_C_Spine", "J_Bip_C_Hips", P("spine"), "spine")
+        add("J_Bip_C_Chest", "J_Bip_C_Spine", _mid(P("spine"), P("chest")))
+        add("J_Bip_C_UpperChest", "J_Bip_C_Chest", P("chest"), "chest")
+        add("J_Bip_C_Neck", "J_Bip_C_UpperChest", P("neck"), "neck")
+        add("J_Bip_C_Head", "J_Bip_C_Neck", P("head"), "head")
+        add("J_Sec_Hair1_01", "J_Bip_C_Head", P("head") + [0, 15, -5])
+        for s, S in (("left", "L"), ("right", "R")):
+            add(f"J_Bip_{S}_Shoulder", "J_Bip_C_UpperChest", P(f"{s}_shoulder"), f"{s}_shoulder")
+            add(f"J_Bip_{S}_UpperArm", f"J_Bip_{S}_Shoulder", P(f"{s}_upper_arm"), f"{s}_upper_arm")
+            add(f"J_Bip_{S}_LowerArm", f"J_Bip_{S}_UpperArm", P(f"{s}_forearm"), f"{s}_forearm")
+            add(f"J_Bip_{S}_Hand", f"J_Bip_{S}_LowerArm", P(f"{s}_hand"), f"{s}_hand")
+            add(f"J_Bip_{S}_UpperLeg", "J_Bip_C_Hips", P(f"{s}_upper_leg"), f"{s}_upper_leg")
+            add(f"J_Bip_{S}_LowerLeg", f"J_Bip_{S}_UpperLeg", P(f"{s}_lower_leg"), f"{s}_lower_leg")
+            add(f"J_Bip_{S}_Foot", f"J_Bip_{S}_LowerLeg", P(f"{s}_foot"), f"{s}_foot")
+            add(f"J_Bip_{S}_ToeBase", f"J_Bip_{S}_Foot", P(f"{s}_toes"), f"{s}_toes")
     else:
         raise ValueError(conv)
     # file order must have parents first; the builders above do
     return build(J), exp
 
 
-CONVENTIONS = ["cmu", "mixamo", "humanik", "unreal", "rigify", "bandai", "robot", "biped", "smpl", "daz"]
+CONVENTIONS = ["cmu", "mixamo", "humanik", "unreal", "rigify", "bandai", "robot", "biped", "smpl", "daz", "vroid"]
 
 
 # ---------------------------------------------------------------- default character
