@@ -503,7 +503,8 @@ def test_ctrl_c_mid_solve_leaves_no_output(tmp_path):
         try:
             with open(f"/proc/{p.pid}/io") as f:
                 rchar = int(next(ln for ln in f if ln.startswith("rchar")).split()[1])
-        except (OSError, StopIteration):
+        except (OSError, StopIteration):       # no /proc: give the interpreter time to start
+            time.sleep(2.0)
             break
         if rchar > take.stat().st_size // 2:
             break
