@@ -305,7 +305,22 @@ def chain_of_joints(skel, roles: dict) -> np.ndarray:
     return out
 
 
-def place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c0, fit_ratios=True, iters=12):
+def chain_matrix(gpos_T, parents, chain) -> np.ndarray:
+    """A (3, J, 3): per chain, the sum of that chain's T-pose bone vectors on
+    each joint's path from the root, so that positions = c + sum_k r_k A[k]."""
+    J = gpos_T.shape[0]
+    A = np.zeros((3, J, 3))
+    for j in range(J):
+        p = parents[j]
+        v = gpos_T[j] - (gpos_T[p] if p >= 0 else 0.0)
+        if p >= 0:
+            A[:, j] = A[:, p]
+        A[chain[j], j] += v
+    return A
+
+
+def place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c0, fit_ratios=True, iters=20,
+                r0: float = 1.0):
     """Fit the actor at calibration: the skeleton's placement c and the
     actor/character ratios of legs, arms and spine, from the sensors and the
     strap sites' distances (least squares, Gauss-Newton).
@@ -314,18 +329,7 @@ def place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c0, 
     sensor; axes (S, 3) bone axes; gpos_T (J, 3) character T-pose positions
     (metres); chain (J,) chain index per joint. Returns (c, ratios (3,),
     actor T-pose positions (J, 3) without c, rms)."""
-    J = gpos_T.shape[0]
-    V = np.empty_like(gpos_T)
-    for j in range(J):
-        p = parents[j]
-        V[j] = gpos_T[j] - (gpos_T[p] if p >= 0 else 0.0)
-    # A[chain, j] = sum of the bone vectors of that chain on j's path
-    A = np.zeros((3, J, 3))
-    for j in range(J):
-        p = parents[j]
-        if p >= 0:
-            A[:, j] = A[:, p]
-        A[chain[j], j] += V[j]
+    A = chain_matrix(gpos_T, parents, chain)
     a_r = np.array([SITE_DISTANCE[s] for s in sites]) * scale
     sa, sr = SITE_SIGMA
     bones = np.asarray(bones)
@@ -337,20 +341,21 @@ def place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c0, 
         along = np.sum(v * axes, axis=-1)
         rad = np.linalg.norm(v - along[:, None] * axes, axis=-1)
         res = [(along - a_r[:, 0]) / sa, (rad - a_r[:, 1]) / sr]
-        res.append((r - 1.0) / (RATIO_PRIOR_SIGMA if fit_ratios else 1e-6))
+        # each chain near the actor/character height ratio r0 unless the sensors say otherwise
+        res.append((r - r0) / ((RATIO_PRIOR_SIGMA * r0) if fit_ratios else 1e-6))
         return np.concatenate(res)
 
-    x = np.concatenate([np.asarray(c0, dtype=float), np.ones(3)])
+    x = np.concatenate([np.asarray(c0, dtype=float), np.full(3, float(r0))])
     for _ in range(iters):
-        r0 = residual(x)
-        Jm = np.empty((r0.size, x.size))
+        res0 = residual(x)
+        Jm = np.empty((res0.size, x.size))
         for i in range(x.size):
             dx = np.zeros_like(x)
             dx[i] = 1e-5
-            Jm[:, i] = (residual(x + dx) - r0) / 1e-5
-        step, *_ = np.linalg.lstsq(Jm, -r0, rcond=None)
+            Jm[:, i] = (residual(x + dx) - res0) / 1e-5
+        step, *_ = np.linalg.lstsq(Jm, -res0, rcond=None)
         step[:3] = np.clip(step[:3], -0.05, 0.05)
-        step[3:] = np.clip(step[3:], -0.1, 0.1)
+        step[3:] = np.clip(step[3:], -0.1 * r0, 0.1 * r0)
         x = x + step
         if np.linalg.norm(step) < 1e-6:
             break

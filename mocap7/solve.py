@@ -205,24 +205,32 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True) -> C.
                 continue
             raise CharacterError(f"the character has no {role} joint for the {s} sensor")
         bones.append(roles[role])
-    # actor height from the sensors (head sensor to the floor-most foot sensor + priors)
+    # the actor's size from the sensors: head sensor above the foot sensors
+    # (1.46 m for a 1.75 m actor with the documented strap sites); the strap
+    # distances scale with the actor, the first guess of the ratios is the
+    # actor/character height ratio
+    i_h, i_l, i_r = sites.index("head"), sites.index("left_foot"), sites.index("right_foot")
+    span_v = float(cal_pos[i_h, 1] - 0.5 * (cal_pos[i_l, 1] + cal_pos[i_r, 1]))
+    scale = max(span_v / 1.46, 0.3)
     height_T = float(gpos_T[roles["head"], 1] - min(gpos_T[roles["left_foot"], 1], gpos_T[roles["right_foot"], 1]))
-    scale = height_T / 1.40 if height_T > 0 else 1.0   # priors are for a 1.75 m actor (head joint ~1.4 m above ankles)
-    # place the character's T-pose among the sensors: c = mean(sensor - joint - prior offset)
+    r0 = float(np.clip(scale * 1.40 / height_T, 0.05, 20.0)) if height_T > 0 else 1.0
+    chain = C.chain_of_joints(character.skeleton, roles)
+    A0 = C.chain_matrix(gpos_T, character.skeleton.parents, chain)
+    P0 = _scaled_tpose(A0, [r0, r0, r0])
+    # place the actor's T-pose among the sensors: c = mean(sensor - joint - prior offset)
     diffs = []
     for k, s in enumerate(sites):
         if bones[k] < 0 or (s == "chest" and not chest_ok):
             continue
         prior = np.asarray(C.SITE_PRIOR.get(s, (0, 0, 0))) * scale
-        diffs.append(cal_pos[k] - gpos_T[bones[k]] - prior)
+        diffs.append(cal_pos[k] - P0[bones[k]] - prior)
     c = np.mean(diffs, axis=0)
     # fit the actor (placement and leg/arm/spine ratios) with the strap sites' distances
     use = [k for k, s in enumerate(sites) if bones[k] >= 0 and s in C.SITE_DISTANCE
            and not (s == "chest" and not chest_ok)]
     axes = np.array([_site_axis(character, sites[k], grot_T, gpos_T) for k in use])
-    chain = C.chain_of_joints(character.skeleton, roles)
     c, r_fit, _, rms, A = C.place_actor(cal_pos[use], [bones[k] for k in use], [sites[k] for k in use], axes,
-                                        gpos_T, character.skeleton.parents, chain, scale, c)
+                                        gpos_T, character.skeleton.parents, chain, scale, c, r0=r0)
     r_used = np.where(np.abs(r_fit - 1.0) < C.RATIO_SNAP, 1.0, r_fit)
     if np.any(r_used != r_fit):
         # re-place with the snapped ratios held fixed
