@@ -121,7 +121,7 @@ class Calibration:
             "mounts": {s: {"offset_m": np.round(self.mount_off[k], 4).tolist(),
                            "rotation_wxyz": np.round(self.mount_rot[k], 5).tolist()}
                        for k, s in enumerate(self.sites)},
-            "actor": {k: round(float(v), 4) for k, v in self.actor.items()},
+            "actor": {k: (v if isinstance(v, dict) else round(float(v), 4)) for k, v in self.actor.items()},
             "ratios": {k: round(float(v), 4) for k, v in self.ratios.items()},
             "notes": list(self.notes),
         }
