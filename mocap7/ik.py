@@ -17,7 +17,7 @@ from . import quat as Q
 
 
 def _unit(v: np.ndarray, eps: float = 1e-12) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    n = Q.norm(v)[..., None]
     return v / np.maximum(n, eps)
 
 
@@ -45,7 +45,7 @@ def two_bone(base: np.ndarray, target: np.ndarray, L1: float, L2: float,
     limb cannot fold tighter). Returns (mid (F,3), end (F,3), interior angle
     psi (F,), reach ratio L3/(L1+L2) before clamping (F,))."""
     axis = target - base
-    d = np.linalg.norm(axis, axis=-1)
+    d = Q.norm(axis)
     u = axis / np.maximum(d, 1e-12)[:, None]
     dmax = L1 + L2
     # the tightest fold allowed: interior angle >= min_angle
@@ -59,8 +59,8 @@ def two_bone(base: np.ndarray, target: np.ndarray, L1: float, L2: float,
     cos_a = np.clip((L1 * L1 + de * de - L2 * L2) / (2 * L1 * np.maximum(de, 1e-12)), -1.0, 1.0)
     sin_a = np.sqrt(1.0 - cos_a * cos_a)
     # bend direction perpendicular to the axis
-    b = bend_dir - np.sum(bend_dir * u, axis=-1, keepdims=True) * u
-    bn = np.linalg.norm(b, axis=-1)
+    b = bend_dir - Q.dot(bend_dir, u)[..., None] * u
+    bn = Q.norm(b)
     # degenerate: pick any perpendicular
     fallback = Q.cross(u, np.array([0.0, 0.0, 1.0]))
     fb2 = Q.cross(u, np.array([1.0, 0.0, 0.0]))
@@ -83,10 +83,10 @@ def frame_rotation(a_from: np.ndarray, b_from: np.ndarray, a_to: np.ndarray, b_t
     at = _unit(a_to)
     b1 = Q.rotate(q1, np.broadcast_to(b_from, at.shape))
     # components perpendicular to a_to
-    b1 = b1 - np.sum(b1 * at, -1, keepdims=True) * at
-    bt = b_to - np.sum(b_to * at, -1, keepdims=True) * at
+    b1 = b1 - Q.dot(b1, at)[..., None] * at
+    bt = b_to - Q.dot(b_to, at)[..., None] * at
     s = np.sum(Q.cross(b1, bt) * at, -1)
-    c = np.sum(b1 * bt, -1)
+    c = Q.dot(b1, bt)
     half = 0.5 * np.arctan2(s, c)
     tw = np.empty(at.shape[:-1] + (4,))
     tw[..., 0] = np.cos(half)

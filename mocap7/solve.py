@@ -59,8 +59,6 @@ class SolveOptions:
     soft_reach_m: float = 0.004
     max_fill_s: float = 0.5
     ratio_tolerance: float = 0.06      # actor/character ratios within this are taken as 1
-    arm_swivel: str = "normal"          # normal | plane | mix (docs/solve.md)
-    leg_swivel: str = "normal"
 
 
 @dataclass
@@ -72,7 +70,7 @@ class SolveResult:
 
 
 def _unit(v):
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+    return v / np.maximum(Q.norm(v)[..., None], 1e-12)
 
 
 def _timed(report, name):
@@ -309,7 +307,7 @@ def _chain_between(skel, top: int, bottom: int) -> list[int]:
     return ch[ch.index(top) + 1:]
 
 
-IK_BLOCK = 8192   # frames per block: the arrays of a block stay in the CPU cache
+IK_BLOCK = 4096   # frames per block: the arrays of a block stay in the CPU cache
 
 
 def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOptions, chest_ok=True,
@@ -395,62 +393,27 @@ def _ik_block(character, cal, tg, opts, chest_ok):
     grot_T, gpos_T = _tpose_m(character)
     tpose_local = np.asarray(character.tpose, dtype=float)
     irep: dict = {}
-    G = np.full((F, J, 4), np.nan)
-    P = np.full((F, J, 3), np.nan)
-    done = np.zeros(J, dtype=bool)
-    loc = np.broadcast_to(tpose_local, (F, J, 4)).copy()
-    trans = np.broadcast_to(sk.offsets, (F, J, 3)).copy()
-
-    def fk_from(j):
-        """Global of j from its parent's global and loc/trans (parent must be done)."""
-        p = sk.parents[j]
-        if p < 0:
-            G[:, j] = loc[:, j]
-            P[:, j] = trans[:, j] * um
-        else:
-            G[:, j] = Q.mul(G[:, p], loc[:, j])
-            P[:, j] = P[:, p] + Q.rotate(G[:, p], trans[:, j] * um)
-        done[j] = True
-
-    def set_global(j, g):
-        p = sk.parents[j]
-        loc[:, j] = g if p < 0 else Q.inv_mul(G[:, p], g)
-        fk_from(j)
-
-    def ensure(j):
-        """FK for j and its undone ancestors."""
-        for a in sk.chain(j):
-            if not done[a]:
-                fk_from(a)
+    kin = _Kin(sk, tpose_local, F)
+    G, P = kin.G, kin.P
+    set_global, ensure, fk_from = kin.set_global, kin.ensure, kin.refresh
 
     r_arm = cal.ratios.get("arm", 1.0)
     r_sp = cal.ratios.get("spine", 1.0)
     # ---- root / hips
     hips = roles["hips"]
     g_h, p_h, p_h_act = tg["g_h"], tg["p_h"], tg["p_h_act"]
-    for a in sk.chain(hips)[:-1]:
-        fk_from(a)
     # position: the hips' own position channels if it has them, else move the top-most joint that has
     movers = [j for j in sk.chain(hips) if sk.has_position(j)] or [sk.chain(hips)[0]]
     mover = movers[-1]
     set_global(hips, g_h)
     if mover == hips:
         par = sk.parents[hips]
-        if par < 0:
-            trans[:, hips] = p_h / um
-        else:
-            trans[:, hips] = Q.inv_rotate(G[:, par], p_h - P[:, par]) / um
-        fk_from(hips)
+        kin.set_trans(hips, p_h if par < 0 else Q.inv_rotate(G[:, par], p_h - P[:, par]))
     else:
         # shift the mover so the hips land on target (ancestors keep their T-pose rotation)
         delta = p_h - P[:, hips]
         par = sk.parents[mover]
-        if par < 0:
-            trans[:, mover] += delta / um
-        else:
-            trans[:, mover] += Q.inv_rotate(G[:, par], delta) / um
-        for a in sk.chain(hips)[sk.chain(hips).index(mover):]:
-            fk_from(a)
+        kin.set_trans(mover, kin.trans_m(mover) + (delta if par < 0 else Q.inv_rotate(G[:, par], delta)))
     D_h = Q.mul(g_h, Q.conj(grot_T[hips]))
 
     # ---- spine to chest, neck to head
@@ -487,19 +450,121 @@ def _ik_block(character, cal, tg, opts, chest_ok):
         ensure(ua)
         _solve_limb(sk, ua, fa, hd, p_wrist, g_hand, grot_T, gpos_T, G, P, set_global, ensure,
                     bend_motion=np.array([0.0, 0.0, 1.0]), kind="arm", D_body=D_c,
-                    twist_share=opts.forearm_twist, soft=opts.soft_reach_m, reach=reach, name=f"{side}_arm",
-                    method=opts.arm_swivel)
+                    twist_share=opts.forearm_twist, soft=opts.soft_reach_m, reach=reach, name=f"{side}_arm")
         # leg
         ul, ll, ft = roles[f"{side}_upper_leg"], roles[f"{side}_lower_leg"], roles[f"{side}_foot"]
         ensure(ul)
         _solve_limb(sk, ul, ll, ft, tg[f"p_{side}_ankle"], tg[f"g_{side}_foot"], grot_T, gpos_T, G, P,
                     set_global, ensure, bend_motion=np.array([0.0, 0.0, -1.0]), kind="leg", D_body=D_h,
-                    twist_share=0.0, soft=opts.soft_reach_m, reach=reach, name=f"{side}_leg",
-                    method=opts.leg_swivel)
+                    twist_share=0.0, soft=opts.soft_reach_m, reach=reach, name=f"{side}_leg")
     for k, v in reach.items():
         irep[f"{k}_unreach"] = v
-    # remaining joints: T-pose locals (already in loc)
+    loc, trans = kin.arrays(um)
     return loc, trans, irep
+
+
+class _Lazy:
+    """`X[:, j]` access to a per-joint function (keeps the helpers' array syntax)."""
+
+    def __init__(self, fn):
+        self.fn = fn
+
+    def __getitem__(self, key):
+        return self.fn(key[1])
+
+
+class _Kin:
+    """Forward kinematics of one block, lazily and per joint.
+
+    Each joint's global rotation and position is its own contiguous (F, 4) /
+    (F, 3) array, computed when first asked for and dropped (with its
+    subtree's) when the joint or an ancestor is set; joints never asked for
+    cost nothing. Local rotations not set stay the T-pose constants,
+    translations the offsets (metres)."""
+
+    def __init__(self, sk, tpose_local, F):
+        self.sk, self.F = sk, F
+        self.tl = tpose_local
+        self.off_m = sk.offsets * sk.units_m
+        self.L: dict = {}
+        self.T: dict = {}
+        self.Gc: dict = {}
+        self.Pc: dict = {}
+        kids = [[] for _ in range(sk.n)]
+        for j, p in enumerate(sk.parents):
+            if p >= 0:
+                kids[p].append(j)
+        self.subtree = []
+        for j in range(sk.n):
+            out, stack = [], [j]
+            while stack:
+                x = stack.pop()
+                out.append(x)
+                stack.extend(kids[x])
+            self.subtree.append(out)
+        self.G = _Lazy(self.glob)
+        self.P = _Lazy(self.pos)
+
+    def local(self, j):
+        return self.L.get(j, self.tl[j])
+
+    def trans_m(self, j):
+        return self.T.get(j, self.off_m[j])
+
+    def glob(self, j):
+        g = self.Gc.get(j)
+        if g is None:
+            p = self.sk.parents[j]
+            lj = self.local(j)
+            if p < 0:
+                g = np.broadcast_to(lj, (self.F, 4)) if lj.ndim == 1 else lj
+            else:
+                g = Q.mul(self.glob(p), lj)
+            self.Gc[j] = g
+        return g
+
+    def pos(self, j):
+        x = self.Pc.get(j)
+        if x is None:
+            p = self.sk.parents[j]
+            t = self.trans_m(j)
+            if p < 0:
+                x = np.broadcast_to(t, (self.F, 3)) if t.ndim == 1 else t
+            else:
+                x = self.pos(p) + Q.rotate(self.glob(p), t)
+            self.Pc[j] = x
+        return x
+
+    def _drop(self, j, rotations=True):
+        for d in self.subtree[j]:
+            if rotations:
+                self.Gc.pop(d, None)
+            self.Pc.pop(d, None)
+
+    def set_global(self, j, g):
+        p = self.sk.parents[j]
+        self.L[j] = g if p < 0 else Q.inv_mul(self.glob(p), g)
+        self._drop(j)
+        self.Gc[j] = g
+
+    def set_trans(self, j, t_m):
+        self.T[j] = t_m
+        self._drop(j, rotations=False)
+
+    def refresh(self, j):
+        self._drop(j)
+
+    def ensure(self, j):
+        pass
+
+    def arrays(self, um):
+        J = self.sk.n
+        loc = np.empty((self.F, J, 4))
+        trans = np.empty((self.F, J, 3))
+        for j in range(J):
+            loc[:, j] = self.local(j)
+            trans[:, j] = self.trans_m(j) / um
+        return loc, trans
 
 
 def _bend_chain(sk, top, bottom, D_top, D_bottom, grot_T, gpos_T, set_global, G, P, target, irep, name):
@@ -571,7 +636,7 @@ def _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_chest, sg
 
 
 def _solve_limb(sk, a, b, c, target, g_end, grot_T, gpos_T, G, P, set_global, ensure, *, bend_motion, kind,
-                D_body, twist_share, soft, reach, name, method="normal"):
+                D_body, twist_share, soft, reach, name):
     """Two-bone IK for joints a (base) - b (middle) - c (end) to put c at target."""
     F = target.shape[0]
     base = P[:, a]
@@ -586,22 +651,12 @@ def _solve_limb(sk, a, b, c, target, g_end, grot_T, gpos_T, G, P, set_global, en
     # hinge axis carried by the end sensor (hand or foot) from the T-pose
     n = Q.rotate(D_end, np.broadcast_to(hinge_T, (F, 3)))
     bend_n = np.cross(u, n)
-    if method == "plane":
-        # the end's flexion axis (its own copy of the direction the limb swings to) lies in the limb's plane
-        z = Q.rotate(D_end, np.broadcast_to(bend_motion, (F, 3)))
-        bend_n = -(z - np.sum(z * u, -1, keepdims=True) * u)
-    elif method == "mix":
-        z = Q.rotate(D_end, np.broadcast_to(bend_motion, (F, 3)))
-        bp = -(z - np.sum(z * u, -1, keepdims=True) * u)
-        bend_n = _unit(bend_n) + _unit(bp)
-    if method == "wrist":
-        bend_n = _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, bend_motion, soft)
-    w = np.clip(np.linalg.norm(bend_n, axis=-1) / 0.4, 0.0, 1.0)[:, None]
+    w = np.clip(Q.norm(bend_n) / 0.4, 0.0, 1.0)[:, None]
     if kind == "arm":
         pole = Q.rotate(D_body, np.broadcast_to(np.array([0.0, -1.0, -0.3]), (F, 3)))   # elbows down and back
     else:
         pole = Q.rotate(D_body, np.broadcast_to(np.array([0.0, 0.0, 1.0]), (F, 3)))     # knees forward
-    pole = pole - np.sum(pole * u, -1, keepdims=True) * u
+    pole = pole - Q.dot(pole, u)[..., None] * u
     bend = w * _unit(bend_n) + (1 - w) * _unit(pole)
     mid, end, psi, ratio, normal = ik.two_bone(base, target, L1, L2, bend, soft=soft, min_angle=np.radians(25))
     reach[name] = float(np.mean(ratio > 1.0))
@@ -623,43 +678,6 @@ def _solve_limb(sk, a, b, c, target, g_end, grot_T, gpos_T, G, P, set_global, en
         # the end is not under the middle joint (a game rig's IK-style foot): set it directly
         ensure(sk.parents[c])
         set_global(c, Q.mul(D_end, grot_T[c]))
-
-
-import os as _os
-WRIST_SIGMA_DEG = tuple(float(x) for x in _os.environ.get("MOCAP7_WRIST_SIGMA", "12,20,45").split(","))
-
-
-def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, bend_motion, soft, K=24):
-    """The swivel that makes the wrist's rotation most probable: for candidate
-    elbow positions on the swivel circle, the hand's rotation relative to the
-    forearm is split about the T-pose forearm axis (twist), hinge axis
-    (deviation) and the third axis (flexion); the cost weighs each by its
-    human range (WRIST_SIGMA_DEG). Returns a bend direction (F, 3)."""
-    F = base.shape[0]
-    u = _unit(target - base)
-    a = np.cross(u, np.array([0.0, 0.0, 1.0]))
-    a = np.where(np.linalg.norm(a, axis=-1, keepdims=True) < 1e-6, np.cross(u, np.array([1.0, 0.0, 0.0])), a)
-    a = _unit(a)
-    b = np.cross(u, a)
-    axes = np.stack([dir2_T, hinge_T, _unit(np.cross(dir2_T, hinge_T))])
-    sig = np.radians(np.array(WRIST_SIGMA_DEG))
-    phis = np.linspace(0, 2 * np.pi, K, endpoint=False)
-    costs = np.empty((K, F))
-    for i, ph in enumerate(phis):
-        bd = np.cos(ph) * a + np.sin(ph) * b
-        mid, end, _, _, nrm = ik.two_bone(base, target, L1, L2, bd, soft=soft, min_angle=np.radians(25))
-        _, D2 = ik.limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T, nrm)
-        W = Q.mul(Q.conj(D2), D_end)
-        rv = Q.to_rotvec(W)
-        comp = rv @ axes.T
-        costs[i] = np.sum((comp / sig) ** 2, axis=-1)
-    k = np.argmin(costs, axis=0)
-    fi = np.arange(F)
-    c0, cm, cp = costs[k, fi], costs[(k - 1) % K, fi], costs[(k + 1) % K, fi]
-    den = cm - 2 * c0 + cp
-    off = np.where(den > 1e-12, 0.5 * (cm - cp) / np.where(den > 1e-12, den, 1.0), 0.0)
-    ph = phis[k] + np.clip(off, -0.5, 0.5) * (2 * np.pi / K)
-    return np.cos(ph)[:, None] * a + np.sin(ph)[:, None] * b
 
 
 def _foot_lock(p_ankle, g_foot, rate_hz, ankle_T):
