@@ -99,3 +99,31 @@ def test_import_and_solve_use_config(tmp_path, root):
     # format from the config disagrees with the output's extension -> usage error
     rc, _, err = run(["--config", "studio.toml", "solve", "t.m7", "-o", "t.glb"], tmp_path)
     assert rc == 2 and "--format" in err
+
+
+def test_record_with_everything_from_the_config(tmp_path):
+    """A studio's config: port, baud, map, full scale, hemisphere come from mocap7.toml."""
+    from mocap7 import emulator, fob, m7log
+    import numpy as np
+    F = 400
+    t = np.arange(F)[:, None, None] / 50.0
+    pos = 30 + 10 * np.sin(t + np.arange(21).reshape(1, 7, 3))
+    q = np.zeros((F, 7, 4))
+    q[..., 0] = 1
+    e = emulator.FlockEmulator(emulator.split_frames(fob.encode_frames(pos, q)), rate_hz=50).start()
+    try:
+        sites = ["hip", "chest", "head", "right_hand", "left_hand", "left_foot", "right_foot"]
+        (tmp_path / "mocap7.toml").write_text(
+            f'port = "{e.path}"\nbaud = 57600\nmap = {json_list(sites)}\nfull_scale = 144\nhemisphere = "forward"\n')
+        rc, _, err = run(["record", "-o", "t.m7", "--duration", "1.5"], tmp_path)
+        assert rc == 0, err
+    finally:
+        e.stop()
+    dev = m7log.read_header(str(tmp_path / "t.m7"))["device"]
+    assert dev["port"] == e.path and dev["baud"] == 57600 and dev["sites"] == sites
+    assert dev["full_scale_in"] == 144 and dev["hemisphere"] == "forward"
+
+
+def json_list(xs):
+    import json
+    return json.dumps(xs)
