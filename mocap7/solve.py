@@ -58,7 +58,6 @@ class SolveOptions:
     forearm_twist: float = 0.6         # share of the hand's twist the forearm takes
     soft_reach_m: float = 0.004
     max_fill_s: float = 0.5
-    ratio_tolerance: float = 0.06      # actor/character ratios within this are taken as 1
 
 
 @dataclass
@@ -285,6 +284,17 @@ def _site_axis(character, site, grot_T, gpos_T) -> np.ndarray:
     return d / max(np.linalg.norm(d), 1e-9)
 
 
+def _limb_axes(character, side, limb, gpos_T):
+    """T-pose directions of a limb's two bones and its hinge axis (positive flexion)."""
+    r = character.roles
+    a, b, c = (r[f"{side}_{x}"] for x in (("upper_arm", "forearm", "hand") if limb == "arm"
+                                          else ("upper_leg", "lower_leg", "foot")))
+    bend_motion = np.array([0.0, 0.0, 1.0]) if limb == "arm" else np.array([0.0, 0.0, -1.0])
+    d1 = _unit(gpos_T[b] - gpos_T[a])
+    d2 = _unit(gpos_T[c] - gpos_T[b])
+    return d1, d2, _unit(np.cross(d1, bend_motion))
+
+
 def _lowest_foot_point(character, gpos_T) -> float:
     r = character.roles
     js = [r[k] for k in ("left_foot", "right_foot", "left_toes", "right_toes") if k in r]
@@ -372,8 +382,15 @@ def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep) 
     if chest_ok:
         tg["g_c"], p = bone_from("chest")
         tg["p_c"] = tg["p_h"] + (p - tg["p_h_act"]) / r_sp
+    grot_T, _ = _tpose_m(character)
     for side in ("left", "right"):
         tg[f"g_{side}_hand"], tg[f"p_{side}_wrist"] = bone_from(f"{side}_hand")
+        # the paper's normal vector: the hinge axis carried by the hand (foot) from the T-pose
+        for limb, end_site, end_role in (("arm", f"{side}_hand", f"{side}_hand"), ("leg", f"{side}_foot", f"{side}_foot")):
+            _, _, hinge_T = _limb_axes(character, side, limb, gpos_T)
+            g_end = tg[f"g_{side}_hand"] if limb == "arm" else bone_from(end_site)[0]
+            n = Q.rotate(Q.mul(g_end, Q.conj(grot_T[roles[end_role]])), np.broadcast_to(hinge_T, (F, 3)))
+            tg[f"n_{side}_{limb}"] = _unit(n)
         g_foot, p_ankle = bone_from(f"{side}_foot")
         p_ankle = p_ankle / r_leg
         if opts.foot_lock:
@@ -450,13 +467,15 @@ def _ik_block(character, cal, tg, opts, chest_ok):
         ensure(ua)
         _solve_limb(sk, ua, fa, hd, p_wrist, g_hand, grot_T, gpos_T, G, P, set_global, ensure,
                     bend_motion=np.array([0.0, 0.0, 1.0]), kind="arm", D_body=D_c,
-                    twist_share=opts.forearm_twist, soft=opts.soft_reach_m, reach=reach, name=f"{side}_arm")
+                    twist_share=opts.forearm_twist, soft=opts.soft_reach_m, reach=reach, name=f"{side}_arm",
+                    normal_end=tg[f"n_{side}_arm"])
         # leg
         ul, ll, ft = roles[f"{side}_upper_leg"], roles[f"{side}_lower_leg"], roles[f"{side}_foot"]
         ensure(ul)
         _solve_limb(sk, ul, ll, ft, tg[f"p_{side}_ankle"], tg[f"g_{side}_foot"], grot_T, gpos_T, G, P,
                     set_global, ensure, bend_motion=np.array([0.0, 0.0, -1.0]), kind="leg", D_body=D_h,
-                    twist_share=0.0, soft=opts.soft_reach_m, reach=reach, name=f"{side}_leg")
+                    twist_share=0.0, soft=opts.soft_reach_m, reach=reach, name=f"{side}_leg",
+                    normal_end=tg[f"n_{side}_leg"])
     for k, v in reach.items():
         irep[f"{k}_unreach"] = v
     loc, trans = kin.arrays(um)
@@ -636,7 +655,7 @@ def _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_chest, sg
 
 
 def _solve_limb(sk, a, b, c, target, g_end, grot_T, gpos_T, G, P, set_global, ensure, *, bend_motion, kind,
-                D_body, twist_share, soft, reach, name):
+                D_body, twist_share, soft, reach, name, normal_end):
     """Two-bone IK for joints a (base) - b (middle) - c (end) to put c at target."""
     F = target.shape[0]
     base = P[:, a]
@@ -647,9 +666,8 @@ def _solve_limb(sk, a, b, c, target, g_end, grot_T, gpos_T, G, P, set_global, en
     hinge_T = _unit(np.cross(dir1_T, bend_motion))
     D_end = Q.mul(g_end, Q.conj(grot_T[c]))
     u = _unit(target - base)
-    # the paper's normal vector: the limb bends in the plane whose normal is the
-    # hinge axis carried by the end sensor (hand or foot) from the T-pose
-    n = Q.rotate(D_end, np.broadcast_to(hinge_T, (F, 3)))
+    # the limb bends in the plane whose normal is the end sensor's hinge axis (made in _sensor_targets)
+    n = normal_end
     bend_n = np.cross(u, n)
     w = np.clip(Q.norm(bend_n) / 0.4, 0.0, 1.0)[:, None]
     if kind == "arm":
