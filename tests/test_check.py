@@ -127,3 +127,12 @@ def test_update_bounds_rewrites_the_expectation(root, tmp_path):
     assert e["measured"]["mpjpe_cm"] < e["max"]["mpjpe_cm"] <= 1.2 * e["measured"]["mpjpe_cm"] + 0.11
     rc, out, _ = run("check", str(tmp_path))
     assert rc == 0 and out.startswith("walk_normal: ok")
+
+
+def test_a_worse_solve_breaks_the_shipped_bounds(root, tmp_path):
+    """The shipped bounds catch a real regression: the same fixture solved
+    without foot locking and smoothing (as a broken change to the solver would)."""
+    copy_fixture(root, tmp_path, solve={"foot_lock": False, "smooth_hz": None})
+    r = check.check_one(str(tmp_path / "walk_normal.expect.json"))
+    assert not r["ok"] and r["error"] is None and r["exit_code"] == EXIT_GATE
+    assert any(b.startswith(("foot_skate_cm_s", "jitter_ratio")) for b in r["broken"]), r["broken"]
