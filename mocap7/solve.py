@@ -52,6 +52,7 @@ class SolveOptions:
     calibration: str = "auto"          # auto | marker | START-END (seconds)
     smooth_hz: float | None = 6.0      # None/0: off
     foot_lock: bool = True
+    floor: bool = True                 # feet never through the floor
     from_s: float | None = None
     to_s: float | None = None
     fps: float | None = None
@@ -396,6 +397,9 @@ def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep) 
         if opts.foot_lock:
             p_ankle, contact = _foot_lock(p_ankle, g_foot, rate_hz, gpos_T[roles[f"{side}_foot"]])
             irep[f"{side}_foot_contact_fraction"] = round(float(contact.mean()), 4)
+        if opts.floor:
+            p_ankle, lifted = _keep_above_floor(character, side, g_foot, p_ankle, gpos_T, grot_T)
+            irep[f"{side}_foot_floor_lift_fraction"] = round(float(lifted), 4)
         tg[f"g_{side}_foot"], tg[f"p_{side}_ankle"] = g_foot, p_ankle
     return tg
 
@@ -446,6 +450,8 @@ def _ik_block(character, cal, tg, opts, chest_ok):
         D_c = Q.slerp(D_h, D_head, np.full(F, 0.6))
         p_c = None
     _bend_chain(sk, hips, chest, D_h, D_c, grot_T, gpos_T, set_global, G, P, p_c, irep, "spine")
+    # the head in human range of the chest (the neck chain shares what is left)
+    D_head = Q.mul(D_c, _clamp_angle(Q.mul(Q.conj(D_c), D_head), np.radians(NECK_LIMIT_DEG)))
     _bend_chain(sk, chest, head, D_c, D_head, grot_T, gpos_T, set_global, G, P, p_head, irep, "neck")
     # everything else hanging off the trunk keeps its T-pose locals until solved
     # ---- limbs
@@ -688,14 +694,60 @@ def _solve_limb(sk, a, b, c, target, g_end, grot_T, gpos_T, G, P, set_global, en
     set_global(a, Q.mul(D1, grot_T[a]))
     for j in _chain_between(sk, a, b):
         set_global(j, Q.mul(D1 if j != b else D2, grot_T[j]))
+    limit = np.radians(WRIST_LIMIT_DEG if kind == "arm" else ANKLE_LIMIT_DEG)
     if c in sk.chain(c) and b in sk.chain(c):
         for j in _chain_between(sk, b, c)[:-1]:
             set_global(j, Q.mul(D2, grot_T[j]))
-        set_global(c, Q.mul(D_end, grot_T[c]))
+        # wrist / ankle in human range: the end's rotation relative to the bone above, from the T-pose
+        rel = Q.mul(Q.conj(D2), D_end)
+        set_global(c, Q.mul(Q.mul(D2, _clamp_angle(rel, limit)), grot_T[c]))
     else:
         # the end is not under the middle joint (a game rig's IK-style foot): set it directly
         ensure(sk.parents[c])
         set_global(c, Q.mul(D_end, grot_T[c]))
+
+
+WRIST_LIMIT_DEG = 85.0    # the hand from the forearm (flexion/extension reach ~80 deg)
+ANKLE_LIMIT_DEG = 60.0    # the foot from the shank
+NECK_LIMIT_DEG = 80.0     # the head from the chest
+FLOOR_TOLERANCE_M = 0.005  # a foot may touch 5 mm into the floor (the noise of a planted sensor) before it is lifted
+
+
+def _clamp_angle(q: np.ndarray, limit: float) -> np.ndarray:
+    """Rotations (F, 4) with their angle limited to `limit` radians (same axis)."""
+    ang = Q.angle(q)
+    over = ang > limit
+    if not np.any(over):
+        return q
+    rv = Q.to_rotvec(q)
+    k = np.where(over, limit / np.maximum(ang, 1e-12), 1.0)
+    return np.where(over[:, None], Q.from_rotvec(rv * k[:, None]), q)
+
+
+def _keep_above_floor(character, side, g_foot, p_ankle, gpos_T, grot_T):
+    """Raise the ankle target where the foot would go through the floor.
+
+    The foot's lowest points (the toes joint, its end, and the heel below the
+    ankle at floor level in the T-pose) are carried by the foot's rotation;
+    where the lowest is below y = 0 the ankle rises by the difference.
+    Returns the ankle targets and the fraction of frames lifted."""
+    r = character.roles
+    sk = character.skeleton
+    foot = r[f"{side}_foot"]
+    floor = character.floor_y * sk.units_m if hasattr(character, "floor_y") else 0.0
+    pts = [np.array([0.0, floor - gpos_T[foot, 1], 0.0])]          # the heel, below the ankle
+    toe = r.get(f"{side}_toes")
+    if toe is not None:
+        pts.append(gpos_T[toe] - gpos_T[foot])
+        if toe in sk.end_sites:
+            pts.append(gpos_T[toe] - gpos_T[foot] + Q.rotate(grot_T[toe], sk.end_sites[toe] * sk.units_m))
+    D = Q.mul(g_foot, Q.conj(grot_T[foot]))
+    low = np.min([p_ankle[:, 1] + Q.rotate(D, np.broadcast_to(v, p_ankle.shape))[:, 1] for v in pts], axis=0)
+    # the world floor is at 0 (the character's floor was moved there by the calibration)
+    lift = np.maximum(-low - FLOOR_TOLERANCE_M, 0.0)
+    out = p_ankle.copy()
+    out[:, 1] += lift
+    return out, float(np.mean(lift > 0.002))
 
 
 def _foot_lock(p_ankle, g_foot, rate_hz, ankle_T):

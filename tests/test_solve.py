@@ -46,7 +46,7 @@ def test_fk_puts_hands_and_feet_on_their_targets(clip, clean_take):
     """Solve -> FK: wrists and ankles on their sensors' joint targets (sensor minus mount) within 1 mm."""
     path, sim = clean_take
     ch = character_from_skeleton(clip.skeleton, motion=clip)
-    r = solve_streams(m7log.read_streams(path), ch, SolveOptions(foot_lock=False, smooth_hz=None))
+    r = solve_streams(m7log.read_streams(path), ch, SolveOptions(foot_lock=False, smooth_hz=None, floor=False))
     cal = r.calibration
     wpos, wquat = r.world_sensors
     _, P = fk_motion(r.motion)
@@ -68,6 +68,30 @@ def test_fk_puts_hands_and_feet_on_their_targets(clip, clean_take):
         assert err[inside].max() < 0.001, site
         # at and past full stretch it stops short by no more than the soft zone
         assert err.max() < 0.02, site
+
+
+def test_feet_never_through_the_floor(clean_take):
+    """On the default character (other proportions than the actor) no foot point goes below y = 0."""
+    path, _ = clean_take
+    ch = default_character()
+    r = solve_streams(m7log.read_streams(path), ch, SolveOptions())
+    _, P = fk_motion(r.motion)
+    um = ch.skeleton.units_m
+    floor = ch.floor_y * um
+    for side in ("left", "right"):
+        toe = ch.roles[f"{side}_toes"]
+        assert (P[:, toe, 1] * um - floor).min() > -0.006
+
+
+def test_wrists_and_ankles_stay_in_range(clip, clean_take):
+    path, _ = clean_take
+    ch = character_from_skeleton(clip.skeleton, motion=clip)
+    r = solve_streams(m7log.read_streams(path), ch, SolveOptions())
+    for end, limit in (("left_hand", 85), ("right_foot", 60)):
+        j = ch.roles[end]
+        # the end's local rotation away from its T-pose local one: the joint's own angle
+        d = Q.mul(Q.conj(ch.tpose[j]), r.motion.rotations[:, j])
+        assert np.degrees(Q.angle(d)).max() <= limit + 0.5
 
 
 def test_clean_simulated_walk_is_accurate(clip, clean_take):
