@@ -50,6 +50,26 @@ def _expand(takes, from_list):
     return paths
 
 
+_STAGES = {"read": 0, "clean": 10, "calibrate": 25, "ik": 30, "write": 85, "done": 100}
+
+
+def _stage_bar():
+    """A progress bar over the solve's stages on stderr (only on a terminal)."""
+    bar = click.progressbar(length=100, label="solving", file=sys.stderr)
+    state = {"pos": 0}
+
+    def tick(stage, frac):
+        base = _STAGES.get(stage, 0)
+        span = 55 if stage == "ik" else 0
+        pos = int(base + span * frac)
+        if pos > state["pos"]:
+            bar.update(pos - state["pos"])
+            state["pos"] = pos
+        if stage == "done":
+            bar.render_finish()
+    return tick
+
+
 @click.command("solve")
 @click.argument("takes", nargs=-1, metavar="TAKE.m7...")
 @click.option("-o", "--output", "out", required=True,
@@ -110,7 +130,8 @@ def solve_cmd(takes, out, character, maps, map_file, calibration, from_s, to_s, 
         from mocap7.character import load_character
         ch = load_character(character, m or None, map_file)
         s = solve_take(paths[0], out, ch, SolveOptions(**opts), report_path=report, name=name,
-                       embed=embed, replace_animations=replace_animations, fmt=fmt)
+                       embed=embed, replace_animations=replace_animations, fmt=fmt,
+                       progress=_stage_bar() if (not STATE.quiet and sys.stderr.isatty()) else None)
         for w in s["warnings"]:
             say(f"mocap7: warning: {w}")
         if as_json:

@@ -56,6 +56,9 @@ def run_one(job: BatchJob) -> dict:
         out.update(error=str(e), exit_code=e.exit_code)
     except MemoryError:
         out.update(error="out of memory", exit_code=1)
+    except Exception as e:  # noqa: BLE001 - one take's internal failure must not end the batch
+        out.update(error=f"internal error: {type(e).__name__}: {e}", exit_code=1)
+    out.setdefault("warnings", [])
     out["seconds"] = round(time.perf_counter() - t0, 3)
     return out
 

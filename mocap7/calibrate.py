@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import quat as Q
-from .errors import CalibrationError
+from .errors import CalibrationError, UsageError
 
 # sensor site -> character role of the bone it is strapped to
 SITE_BONE = {
@@ -134,9 +134,9 @@ def parse_window(spec: str, rate_hz: float, frames: int) -> tuple[int, int]:
     try:
         a, b = (float(x) for x in spec.split("-", 1))
     except ValueError:
-        raise CalibrationError(f"--calibration {spec!r}: expected auto, marker or START-END in seconds (e.g. 0-2)") from None
+        raise UsageError(f"--calibration {spec!r}: expected auto, marker or START-END in seconds (e.g. 0-2)") from None
     if not (0 <= a < b):
-        raise CalibrationError(f"--calibration {spec!r}: START must be >= 0 and below END")
+        raise UsageError(f"--calibration {spec!r}: START must be >= 0 and below END")
     fa, fb = int(round(a * rate_hz)), int(round(b * rate_hz))
     if fa >= frames:
         raise CalibrationError(f"--calibration {spec!r}: starts after the take ends ({frames / rate_hz:.2f} s)")

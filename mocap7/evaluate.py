@@ -120,6 +120,8 @@ def _find_roles(skel, label: str) -> dict:
     except CharacterError as e:
         raise CharacterError(f"{label}: no recognizable limbs ({e})") from None
     missing = [r for r in _LIMB_ROLES if r not in roles]
+    if "hips" in roles and missing and len(missing) < len(_LIMB_ROLES):
+        raise CharacterError(f"{label}: no {', '.join(missing)} joint (the metrics need both arms and legs)")
     if "hips" not in roles or len(missing) == len(_LIMB_ROLES):
         raise CharacterError(f"{label}: no recognizable limbs (joints {', '.join(skel.names[:6])}"
                              f"{'...' if skel.n > 6 else ''}; expected a humanoid skeleton)")
@@ -387,12 +389,14 @@ def parse_bounds(items) -> dict:
 
 
 def check_bounds(result: dict, bounds: dict) -> None:
-    """Raise GateError naming the first broken bound (lag_frames by magnitude).
-    A metric that could not be computed (None) does not break its bound."""
+    """Raise GateError naming the broken bounds (lag_frames by magnitude).
+    A metric that could not be computed (None) breaks its bound: a gate
+    cannot pass on what it could not measure."""
     broken = []
     for key, lim in bounds.items():
         v = result.get(key)
         if v is None:
+            broken.append(f"{key} could not be computed")
             continue
         vv = abs(v) if key == "lag_frames" else v
         if vv > lim:

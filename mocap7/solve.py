@@ -103,8 +103,11 @@ def _calibration_window(s: SensorStreams, opts: SolveOptions) -> tuple[tuple[int
     return C.parse_window(spec, s.rate_hz, F), "given"
 
 
-def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None = None) -> SolveResult:
+def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None = None, progress=None) -> SolveResult:
+    """Solve cleaned-or-raw streams on a character. progress: optional
+    callable(stage, fraction 0..1) for a progress display."""
     opts = opts or SolveOptions()
+    tick = progress or (lambda stage, f: None)
     report: dict = {"frames_take": streams.frames, "rate_hz": streams.rate_hz}
     sites = list(streams.sites)
     for s in REQUIRED_SITES:
@@ -114,6 +117,7 @@ def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None =
     if streams.frames < 2:
         raise DataError("the take is empty (fewer than 2 frames)")
     # ---------------------------------------------------------------- clean
+    tick("clean", 0.0)
     with _timed(report, "clean"):
         cs, crep, long_gap = CL.clean(streams, smooth_hz=opts.smooth_hz, max_fill_s=opts.max_fill_s)
     report["clean"] = crep
@@ -125,6 +129,7 @@ def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None =
     if not chest_ok:
         warnings.append("no chest sensor: the spine is solved from hip and head (six-sensor layout)")
     # ---------------------------------------------------------------- calibrate
+    tick("calibrate", 0.0)
     with _timed(report, "calibrate"):
         window, how = _calibration_window(cs, opts)
         cal = calibrate(cs, character, window, chest_ok)
@@ -134,7 +139,8 @@ def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None =
     with _timed(report, "targets"):
         wpos, wquat = cal.to_world(cs.pos, cs.quat)
     with _timed(report, "ik"):
-        rot, trans, irep = solve_ik(character, cal, wpos, wquat, cs.rate_hz, opts, chest_ok)
+        rot, trans, irep = solve_ik(character, cal, wpos, wquat, cs.rate_hz, opts, chest_ok,
+                                    progress=lambda f: tick("ik", f))
     report["ik"] = irep
     F = rot.shape[0]
     motion = Motion(character.skeleton, rot, trans, 1.0 / cs.rate_hz)
@@ -322,7 +328,7 @@ IK_BLOCK = 4096   # frames per block: the arrays of a block stay in the CPU cach
 
 
 def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOptions, chest_ok=True,
-             block: int = IK_BLOCK):
+             block: int = IK_BLOCK, progress=None):
     """All frames at once. wpos (F,S,3) m world, wquat (F,S,4).
     Returns local rotations (F,J,4), local translations (F,J,3) in character units, report.
 
@@ -345,6 +351,8 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
         trans[a:b] = bt
         for k, v in brep.items():
             acc[k] = acc.get(k, 0.0) + v * (b - a)
+        if progress is not None:
+            progress(b / F)
     for k, v in acc.items():
         if k.endswith("_unreach"):
             irep.setdefault("unreachable_fraction", {})[k[:-8]] = round(v / F, 4)
@@ -813,7 +821,8 @@ def output_format(path: str, fmt: str | None = None) -> str:
 
 def solve_take(take: str, out: str, character=None, opts: SolveOptions | None = None, *,
                report_path: str | None = None, name: str | None = None, embed: bool = False,
-               replace_animations: bool = False, force: bool = True, fmt: str | None = None) -> dict:
+               replace_animations: bool = False, force: bool = True, fmt: str | None = None,
+               progress=None) -> dict:
     """Read a take (log path or '-'), solve it on `character` (a Character or
     None for the default) and write `out` (BVH, GLB or glTF by extension;
     '-' writes BVH to stdout). Outputs are replaced atomically. Returns a
@@ -831,11 +840,14 @@ def solve_take(take: str, out: str, character=None, opts: SolveOptions | None = 
         check_output_path(out, force=force)
     if report_path and report_path != "-":
         check_output_path(report_path, force=True)
+    tick = progress or (lambda stage, f: None)
     t0 = time.perf_counter()
+    tick("read", 0.0)
     streams = m7log.read_streams(take)
     t_read = time.perf_counter() - t0
     ch = character if character is not None else default_character()
-    res = solve_streams(streams, ch, opts)
+    res = solve_streams(streams, ch, opts, progress=tick)
+    tick("write", 0.0)
     res.report.setdefault("timings_s", {})["read_decode"] = round(t_read, 4)
     t1 = time.perf_counter()
     if kind == "bvh":
@@ -846,6 +858,7 @@ def solve_take(take: str, out: str, character=None, opts: SolveOptions | None = 
         write_gltf(out, res.motion, ch, name=stem, embed=embed, replace_animations=replace_animations,
                    force=force)
     res.report["timings_s"]["write"] = round(time.perf_counter() - t1, 4)
+    tick("done", 1.0)
     total = time.perf_counter() - t0
     res.report["timings_s"]["total"] = round(total, 4)
     res.report["realtime_factor"] = round(res.motion.frames * res.motion.frame_time / max(total, 1e-9), 1)

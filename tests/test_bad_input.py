@@ -273,7 +273,7 @@ CASES = [
      False),
     ("solve-unknown-format", ["solve", "good.m7", "-o", "out.fbx"], 2, "out.fbx", False),
     # a bad option value, but exit 4 (CalibrationError) today rather than 2
-    ("solve-bad-calibration", ["solve", "good.m7", "-o", "out.bvh", "--calibration", "later"], 4, "later", False),
+    ("solve-bad-calibration", ["solve", "good.m7", "-o", "out.bvh", "--calibration", "later"], 2, "later", False),
     ("solve-bad-smooth", ["solve", "good.m7", "-o", "out.bvh", "--smooth", "-1"], 2, "cutoff", U),
     ("solve-map-no-equals", ["solve", "good.m7", "-o", "out.bvh", "--map", "left_hand"], 2, "--map", U),
     ("solve-unknown-option", ["solve", "good.m7", "-o", "out.bvh", "--bogus"], 2, "No such option", U),
