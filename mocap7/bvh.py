@@ -153,16 +153,21 @@ def parse(text: str, source: str = "BVH") -> Motion:
     return Motion(skel, rot, trans, frame_time)
 
 
-def load(path: str) -> Motion:
+def read_text(path: str, what: str = "BVH file") -> str:
+    """The text of a BVH file ('-' is stdin), with a one-line error for binary data."""
     from .fileio import read_input_bytes
-    raw = read_input_bytes(path, "BVH file")
+    raw = read_input_bytes(path, what)
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
         text = raw.decode("latin-1")
     if "\x00" in text[:4096]:
         raise DataError(f"{path}: not a BVH file (binary data)")
-    return parse(text, path)
+    return text
+
+
+def load(path: str) -> Motion:
+    return parse(read_text(path), path)
 
 
 def channels_to_local(skel: Skeleton, data: np.ndarray):

@@ -403,13 +403,7 @@ def load_character(spec: str | None, maps: dict[str, str] | None = None, map_fil
         if not head.lstrip().startswith(b"HIERARCHY"):
             raise DataError(f"{spec}: not a character file (expected .bvh, .json, .glb or .gltf)")
     from . import bvh
-    raw = read_input_bytes(spec, "character file")
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError:
-        text = raw.decode("latin-1")
-    if "\x00" in text[:4096]:
-        raise DataError(f"{spec}: not a BVH file (binary data)")
+    text = bvh.read_text(spec, "character file")
     if text.lstrip().startswith("HIERARCHY") and "MOTION" not in text:
         text += "\nMOTION\nFrames: 0\nFrame Time: 0.0333333\n"    # a hierarchy-only BVH is a character too
     mo = bvh.parse(text, spec)

@@ -27,6 +27,7 @@ fixture does not hide the others.
 """
 from __future__ import annotations
 
+
 import glob
 import json
 import math
@@ -35,6 +36,7 @@ import tempfile
 import time
 
 from .errors import EXIT_FAILED, EXIT_GATE, DataError, Mocap7Error
+from .evaluate import broken_bounds
 
 SUFFIX = ".expect.json"
 
@@ -96,22 +98,6 @@ def load_expectation(path: str) -> dict:
             "character": rel("character", truth) if "character" in e else truth,
             "solve": dict(e.get("solve", {})), "evaluate": dict(e.get("evaluate", {})),
             "max": {k: float(v) for k, v in bounds.items()}, "raw": e}
-
-
-def broken_bounds(metrics: dict, bounds: dict) -> list[str]:
-    """The bounds a metrics dict breaks, as 'key value > bound' strings.
-    A metric that could not be computed (None) breaks its bound: a gate
-    that cannot measure must not pass."""
-    out = []
-    for k, lim in bounds.items():
-        v = metrics.get(k)
-        if v is None:
-            out.append(f"{k} n/a (bound {lim:g})")
-            continue
-        vv = abs(v) if k == "lag_frames" else v
-        if vv > lim:
-            out.append(f"{k} {v:.4g} > {lim:g}")
-    return out
 
 
 def measure(exp: dict) -> dict:

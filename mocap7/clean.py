@@ -320,7 +320,6 @@ def clean(s: SensorStreams, *, smooth_hz: float | None = 6.0, max_fill_s: float 
     s = uniform_clock(s, report)
     valid = drop_saturated(s, report)
     report["missing_records"] = int((~s.valid).sum())
-    hip = s.sites.index("hip") if "hip" in s.sites else 0
     pos = np.where(valid[..., None], s.pos, np.nan)
     quat = np.where(valid[..., None], s.quat, np.nan)
     pos = repair_hemisphere(pos, valid, list(s.sites), report)

@@ -388,19 +388,25 @@ def parse_bounds(items) -> dict:
     return out
 
 
-def check_bounds(result: dict, bounds: dict) -> None:
-    """Raise GateError naming the broken bounds (lag_frames by magnitude).
-    A metric that could not be computed (None) breaks its bound: a gate
-    cannot pass on what it could not measure."""
-    broken = []
-    for key, lim in bounds.items():
-        v = result.get(key)
+def broken_bounds(metrics: dict, bounds: dict) -> list[str]:
+    """The bounds a metrics dict breaks, as 'key value > bound' strings
+    (lag_frames by magnitude). A metric that could not be computed (None)
+    breaks its bound: a gate cannot pass on what it could not measure."""
+    out = []
+    for k, lim in bounds.items():
+        v = metrics.get(k)
         if v is None:
-            broken.append(f"{key} could not be computed")
+            out.append(f"{k} n/a (bound {lim:g})")
             continue
-        vv = abs(v) if key == "lag_frames" else v
+        vv = abs(v) if k == "lag_frames" else v
         if vv > lim:
-            broken.append(f"{key} {v:.4g} > {lim:g}")
+            out.append(f"{k} {v:.4g} > {lim:g}")
+    return out
+
+
+def check_bounds(result: dict, bounds: dict) -> None:
+    """Raise GateError naming the broken bounds (see broken_bounds)."""
+    broken = broken_bounds(result, bounds)
     if broken:
         raise GateError("bound broken: " + "; ".join(broken))
 

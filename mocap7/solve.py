@@ -41,7 +41,7 @@ from . import clean as CL
 from . import ik
 from . import quat as Q
 from .errors import CalibrationError, CharacterError, DataError, UsageError
-from .skeleton import Motion, fk
+from .skeleton import Motion
 from .streams import SensorStreams
 
 REQUIRED_SITES = ("hip", "head", "left_hand", "right_hand", "left_foot", "right_foot")
@@ -418,7 +418,6 @@ def _ik_block(character, cal, tg, opts, chest_ok):
     um = sk.units_m
     roles = character.roles
     F = tg["g_h"].shape[0]
-    J = sk.n
     grot_T, gpos_T = _tpose_m(character)
     tpose_local = np.asarray(character.tpose, dtype=float)
     irep: dict = {}
