@@ -519,16 +519,19 @@ def load_gltf_character(path: str, maps=None):
     ch.gltf = src
     info = getattr(ch, "info", None)
     if isinstance(info, dict):
+        pts: dict = {}
         with malformed_as_data_error(path):
-            ah = sole_heights(src, ch.skeleton, ch.roles)
+            ah = sole_heights(src, ch.skeleton, ch.roles, pts)
         if ah:
             # the floor is where the model's soles are (Character.floor_y reads it)
             info["profile"] = {**(info.get("profile") or {}), "ankle_height": ah}
             info["ankle_height"] = "from the mesh under each foot"
+            # the sole's corners, for the solve to keep the whole foot above the floor
+            info["foot_points_m"] = pts
     return ch
 
 
-def sole_heights(src: GltfSource, skel: Skeleton, roles: dict) -> dict[str, float]:
+def sole_heights(src: GltfSource, skel: Skeleton, roles: dict, points: dict | None = None) -> dict[str, float]:
     """Per side, the height of the foot joint above the lowest vertex that
     moves with the foot (skinned mostly to it or below it, or a rigid mesh
     under it), in the bind pose, metres. {} when no mesh follows the feet."""
@@ -543,7 +546,7 @@ def sole_heights(src: GltfSource, skel: Skeleton, roles: dict) -> dict[str, floa
         if f is None:
             continue
         below = {f} | {j for j in range(skel.n) if f in skel.chain(j)}
-        lows = []
+        lows, sole = [], []
         for i, node in enumerate(tree.get("nodes", [])):
             if "mesh" not in node:
                 continue
@@ -562,7 +565,9 @@ def sole_heights(src: GltfSource, skel: Skeleton, roles: dict) -> dict[str, floa
                     top = jj[np.arange(len(jj)), np.argmax(ww, axis=1)]
                     sel = np.isin(np.array(jn)[np.clip(top, 0, len(jn) - 1)], list(below))
                     if sel.any():
-                        lows.append(float((P[sel] @ M[:3, :3].T + M[:3, 3])[:, 1].min()))
+                        Vw = P[sel] @ M[:3, :3].T + M[:3, 3]
+                        lows.append(float(Vw[:, 1].min()))
+                        sole.append(Vw)
             else:
                 a = par[i]
                 while a >= 0 and a not in node_of:
@@ -572,11 +577,21 @@ def sole_heights(src: GltfSource, skel: Skeleton, roles: dict) -> dict[str, floa
                 for pr in prims:
                     if "POSITION" in pr.get("attributes", {}):
                         P = accessor_array(tree, src.buffers, pr["attributes"]["POSITION"])
-                        lows.append(float((P @ W0[i][:3, :3].T + W0[i][:3, 3])[:, 1].min()))
+                        Vw = P @ W0[i][:3, :3].T + W0[i][:3, 3]
+                        lows.append(float(Vw[:, 1].min()))
+                        sole.append(Vw)
         if lows:
             h = float(src.P0[f, 1] - min(lows))
             if h > 0:
                 out[side] = round(h, 5)
+                if points is not None:
+                    # the sole's corners (lowest 3 cm of the foot's mesh: toe, heel, sides),
+                    # as offsets from the foot joint in the bind pose, metres
+                    V = np.concatenate(sole)
+                    V = V[V[:, 1] < min(lows) + 0.03] - src.P0[f]
+                    ext = [V[np.argmin(V[:, 2])], V[np.argmax(V[:, 2])], V[np.argmin(V[:, 0])], V[np.argmax(V[:, 0])]]
+                    points[side] = [[round(float(x), 5) for x in v] for v in ext]
+        sole.clear()
     return out
 
 

@@ -255,8 +255,7 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True) -> C.
         mount_rot[k] = Q.mul(Q.conj(grot_T[j]), cal_q[k])
     # floor: the character's own floor (its T-pose as defined) unless its feet are below y = 0,
     # scaled with the actor's legs
-    floor = character.floor_y * character.skeleton.units_m if hasattr(character, "floor_y") else \
-        min(0.0, _lowest_foot_point(character, gpos_T))
+    floor = _character_floor(character, gpos_T, grot_T)
     dy = -floor * r_used[0]
     t_wt = -c + np.array([0.0, dy, 0.0])
     actor = {"height_m": float(character.height_m * r_used[0]) if hasattr(character, "height_m") else 0.0,
@@ -300,6 +299,28 @@ def _limb_axes(character, side, limb, gpos_T):
     d1 = _unit(gpos_T[b] - gpos_T[a])
     d2 = _unit(gpos_T[c] - gpos_T[b])
     return d1, d2, _unit(np.cross(d1, bend_motion))
+
+
+def _sole_points(character, side, grot_T) -> list:
+    """A model's own sole corners (a glTF character's mesh: toe, heel, sides)
+    as T-pose offsets from its foot joint (metres). The loader measures them
+    in the bind pose, the skeleton's zero pose, so the T-pose turns them with
+    the foot."""
+    pts = (getattr(character, "info", None) or {}).get("foot_points_m", {}).get(side) or []
+    j = character.roles[f"{side}_foot"]
+    return [Q.rotate(grot_T[j], np.asarray(v, dtype=float)) for v in pts]
+
+
+def _character_floor(character, gpos_T, grot_T) -> float:
+    """The character's floor height in its T-pose (metres): the lowest sole
+    point of a model that has them, else Character.floor_y."""
+    lows = [gpos_T[character.roles[f"{s}_foot"], 1] + v[1]
+            for s in ("left", "right") for v in _sole_points(character, s, grot_T)]
+    if lows:
+        return float(min(lows))
+    if hasattr(character, "floor_y"):
+        return float(character.floor_y * character.skeleton.units_m)
+    return min(0.0, _lowest_foot_point(character, gpos_T))
 
 
 def _lowest_foot_point(character, gpos_T) -> float:
@@ -741,8 +762,9 @@ def _keep_above_floor(character, side, g_foot, p_ankle, gpos_T, grot_T):
     r = character.roles
     sk = character.skeleton
     foot = r[f"{side}_foot"]
-    floor = character.floor_y * sk.units_m if hasattr(character, "floor_y") else 0.0
+    floor = _character_floor(character, gpos_T, grot_T)
     pts = [np.array([0.0, floor - gpos_T[foot, 1], 0.0])]          # the heel, below the ankle
+    pts += _sole_points(character, side, grot_T)
     toe = r.get(f"{side}_toes")
     if toe is not None:
         pts.append(gpos_T[toe] - gpos_T[foot])
