@@ -193,7 +193,45 @@ def detect_spikes(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, spike_m:
     beyond half the neighbours' own separation."""
     F = pos.shape[0]
     bad = np.zeros(valid.shape, dtype=bool)
-    p = np.nan_to_num(pos)
+    cands = []
+    # in blocks (with a margin) so the arrays stay in cache; candidates keep global indices
+    for a in range(0, F, SPIKE_BLOCK):
+        lo, hi = max(0, a - 4), min(F, a + SPIKE_BLOCK + 4)
+        for c in _spike_candidates(np.nan_to_num(pos[lo:hi]), valid[lo:hi], spike_m):
+            start = c[1] + lo
+            if a <= start < a + SPIKE_BLOCK:
+                cands.append((c[0], start, c[2], c[3]))
+    # a spike also bends the bridges of the runs next to it: keep the best
+    # explanation, then only runs that do not touch an accepted one
+    cands.sort(reverse=True)
+    taken = np.zeros(valid.shape, dtype=bool)
+    for sc, a, L, k in cands:
+        lo, hi = max(0, a - 1), min(F, a + L + 1)
+        if taken[lo:hi, k].any():
+            continue
+        taken[lo:hi, k] = True
+        bad[a:a + L, k] = True
+    n_pos = int(bad.sum())
+    for a in range(1, F - 1, SPIKE_BLOCK):
+        b = min(F - 1, a + SPIKE_BLOCK)
+        q = np.nan_to_num(quat[a - 1:b + 1])
+        d_prev = np.degrees(Q.angle_between(q[1:-1], q[:-2]))
+        d_next = np.degrees(Q.angle_between(q[1:-1], q[2:]))
+        span = np.degrees(Q.angle_between(q[:-2], q[2:]))
+        okq = valid[a:b] & valid[a - 1:b - 1] & valid[a + 1:b + 1]
+        bad[a:b] |= okq & (np.minimum(d_prev, d_next) - 0.5 * span > spike_deg)
+
+    report["spikes"] = int(bad.sum())
+    report["spikes_position"] = n_pos
+    return valid & ~bad
+
+
+SPIKE_BLOCK = 8192
+
+
+def _spike_candidates(p: np.ndarray, valid: np.ndarray, spike_m: float) -> list:
+    """Candidate glitch runs (score, start, length, sensor) in one window (see detect_spikes)."""
+    F = p.shape[0]
     cands = []
     for L in (1, 2, 3):
         n = F - L - 3          # starts a = 2 .. F-L-2
@@ -223,31 +261,9 @@ def detect_spikes(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, spike_m:
             mean = sum(devs) / L
             spread = np.maximum.reduce([Q.norm(d - mean) for d in devs])
             cond &= spread < 0.35 * Q.norm(mean)
-        score = np.where(cond, mag_min, 0.0)
         for a, k in np.argwhere(cond):
-            cands.append((float(score[a, k]), int(a + a0), L, int(k)))
-    # a spike also bends the bridges of the runs next to it: keep the best
-    # explanation, then only runs that do not touch an accepted one
-    cands.sort(reverse=True)
-    taken = np.zeros(valid.shape, dtype=bool)
-    for sc, a, L, k in cands:
-        lo, hi = max(0, a - 1), min(F, a + L + 1)
-        if taken[lo:hi, k].any():
-            continue
-        taken[lo:hi, k] = True
-        bad[a:a + L, k] = True
-    n_pos = int(bad.sum())
-    if F >= 3:
-        q = np.nan_to_num(quat)
-        d_prev = np.degrees(Q.angle_between(q[1:-1], q[:-2]))
-        d_next = np.degrees(Q.angle_between(q[1:-1], q[2:]))
-        span = np.degrees(Q.angle_between(q[:-2], q[2:]))
-        okq = valid[1:-1] & valid[:-2] & valid[2:]
-        badq = okq & (np.minimum(d_prev, d_next) - 0.5 * span > spike_deg)
-        bad[1:-1] |= badq
-    report["spikes"] = int(bad.sum())
-    report["spikes_position"] = n_pos
-    return valid & ~bad
+            cands.append((float(mag_min[a, k]), int(a + a0), L, int(k)))
+    return cands
 
 
 def fill_gaps(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, rate_hz: float, max_fill_s: float,

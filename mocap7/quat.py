@@ -197,9 +197,9 @@ def unroll(q: np.ndarray, axis: int = 0) -> np.ndarray:
     """Make a sequence sign-continuous along `axis` (q and -q are one rotation)."""
     q = np.moveaxis(np.array(q, dtype=float), axis, 0)
     if q.shape[0] > 1:
-        d = np.sum(q[1:] * q[:-1], axis=-1)
-        flip = np.cumsum(d < 0, axis=0) % 2 == 1
-        q[1:] = np.where(flip[..., None], -q[1:], q[1:])
+        d = np.einsum("...i,...i->...", q[1:], q[:-1])
+        flip = (np.cumsum(d < 0, axis=0, dtype=np.int32) & 1).astype(bool)
+        q[1:][flip] *= -1.0
     return np.moveaxis(q, 0, axis)
 
 
