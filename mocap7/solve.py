@@ -53,6 +53,7 @@ class SolveOptions:
     smooth_hz: float | None = 6.0      # None/0: off
     foot_lock: bool = True
     floor: bool = True                 # feet never through the floor
+    elbow_swivel: str = "wrist"        # wrist: the most probable wrist; normal: the paper's normal vector
     from_s: float | None = None
     to_s: float | None = None
     fps: float | None = None
@@ -502,7 +503,7 @@ def _ik_block(character, cal, tg, opts, chest_ok):
         _solve_limb(sk, ua, fa, hd, p_wrist, g_hand, grot_T, gpos_T, G, P, set_global, ensure,
                     bend_motion=np.array([0.0, 0.0, 1.0]), kind="arm", D_body=D_c,
                     twist_share=opts.forearm_twist, soft=opts.soft_reach_m, reach=reach, name=f"{side}_arm",
-                    normal_end=tg[f"n_{side}_arm"])
+                    normal_end=tg[f"n_{side}_arm"], swivel=opts.elbow_swivel)
         # leg
         ul, ll, ft = roles[f"{side}_upper_leg"], roles[f"{side}_lower_leg"], roles[f"{side}_foot"]
         ensure(ul)
@@ -689,7 +690,7 @@ def _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_chest, sg
 
 
 def _solve_limb(sk, a, b, c, target, g_end, grot_T, gpos_T, G, P, set_global, ensure, *, bend_motion, kind,
-                D_body, twist_share, soft, reach, name, normal_end):
+                D_body, twist_share, soft, reach, name, normal_end, swivel="normal"):
     """Two-bone IK for joints a (base) - b (middle) - c (end) to put c at target."""
     F = target.shape[0]
     base = P[:, a]
@@ -703,6 +704,8 @@ def _solve_limb(sk, a, b, c, target, g_end, grot_T, gpos_T, G, P, set_global, en
     # the limb bends in the plane whose normal is the end sensor's hinge axis (made in _sensor_targets)
     n = normal_end
     bend_n = np.cross(u, n)
+    if kind == "arm" and swivel == "wrist":
+        bend_n = _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft)
     w = np.clip(Q.norm(bend_n) / 0.4, 0.0, 1.0)[:, None]
     if kind == "arm":
         pole = Q.rotate(D_body, np.broadcast_to(np.array([0.0, -1.0, -0.3]), (F, 3)))   # elbows down and back
@@ -777,6 +780,56 @@ def _keep_above_floor(character, side, g_foot, p_ankle, gpos_T, grot_T):
     out = p_ankle.copy()
     out[:, 1] += lift
     return out, float(np.mean(lift > 0.002))
+
+
+WRIST_SIGMA_DEG = (60.0, 30.0, 60.0)   # twist about the forearm (pronation), deviation, flexion
+SWIVEL_SAMPLES = 24
+
+
+def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft, K=SWIVEL_SAMPLES):
+    """The elbow's swivel that makes the wrist's rotation the most probable.
+
+    For candidate swivels phi about the shoulder-to-wrist axis u, the hand's
+    rotation relative to the forearm W(phi) is split into its twist about the
+    forearm (pronation), its turn about the elbow's hinge axis (deviation)
+    and about the third axis (flexion), each weighed by its human range
+    (WRIST_SIGMA_DEG). Swiveling turns the whole limb rigidly about u, so
+    W(phi) = conj(D2_0) R_u(-phi) D_end = R_u'(-phi) W_0 with u' = conj(D2_0) u:
+    one solve at phi = 0, then a cheap product per candidate; the best of K
+    is refined by a parabola. Returns a bend direction (F, 3) for two_bone."""
+    F = base.shape[0]
+    u = _unit(target - base)
+    a = Q.cross(u, np.array([0.0, 0.0, 1.0]))
+    a = np.where(Q.norm(a)[:, None] < 1e-6, Q.cross(u, np.array([1.0, 0.0, 0.0])), a)
+    a = _unit(a)
+    b = Q.cross(u, a)
+    mid, end, _, _, nrm = ik.two_bone(base, target, L1, L2, a, soft=soft, min_angle=np.radians(25))
+    _, D2_0 = ik.limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T, nrm)
+    W0 = Q.mul(Q.conj(D2_0), D_end)
+    up = Q.rotate(Q.conj(D2_0), u)
+    axes = np.stack([dir2_T, hinge_T, _unit(np.cross(dir2_T, hinge_T))])
+    inv_sig2 = 1.0 / np.radians(np.array(WRIST_SIGMA_DEG)) ** 2
+    phis = np.linspace(0, 2 * np.pi, K, endpoint=False)
+    costs = np.empty((K, F))
+    r = np.empty((F, 4))
+    for i, ph in enumerate(phis):
+        c, sn = np.cos(-ph / 2), np.sin(-ph / 2)
+        r[:, 0] = c
+        r[:, 1:] = up * sn
+        w = Q.mul(r, W0)
+        # the log map from the vector part: angle/2 = arcsin(|v|) with w >= 0
+        v = w[:, 1:] * np.sign(w[:, :1] + 1e-12)
+        sv = np.minimum(Q.norm(v), 1.0)
+        k_ = np.where(sv > 1e-9, 2.0 * np.arcsin(sv) / np.maximum(sv, 1e-9), 2.0)
+        comp = (v * k_[:, None]) @ axes.T
+        costs[i] = (comp * comp) @ inv_sig2
+    k = np.argmin(costs, axis=0)
+    fi = np.arange(F)
+    c0, cm, cp = costs[k, fi], costs[(k - 1) % K, fi], costs[(k + 1) % K, fi]
+    den = cm - 2 * c0 + cp
+    off = np.where(den > 1e-12, 0.5 * (cm - cp) / np.where(den > 1e-12, den, 1.0), 0.0)
+    ph = phis[k] + np.clip(off, -0.5, 0.5) * (2 * np.pi / K)
+    return np.cos(ph)[:, None] * a + np.sin(ph)[:, None] * b
 
 
 def _foot_lock(p_ankle, g_foot, rate_hz, ankle_T):
