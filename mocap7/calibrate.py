@@ -64,6 +64,28 @@ SITE_DISTANCE = {
 SITE_SIGMA = (0.01, 0.015)   # metres: how well straps keep to those distances
 
 
+DISTORTION_CM_PER_M2 = 0.45   # how far a magnetic tracker's field bends positions at range r: ~0.45 cm * r^2
+
+
+def blend_with_site(off: np.ndarray, axis: np.ndarray, site: str, scale: float, r_m: float) -> np.ndarray:
+    """A measured sensor offset (world T-pose frame, metres) with its
+    distances along and away from the bone axis pulled towards the strap
+    site's, by their precisions: the measurement's error grows with the
+    square of the range (field distortion), the strap site's is SITE_SIGMA.
+    The angle around the axis stays as measured."""
+    a0, r0 = np.asarray(SITE_DISTANCE[site]) * scale
+    sa, sr = SITE_SIGMA
+    sm = 0.002 + DISTORTION_CM_PER_M2 * 0.01 * r_m ** 2
+    along = float(off @ axis)
+    perp = off - along * axis
+    rad = float(np.linalg.norm(perp))
+    wa = (1 / sm ** 2) / (1 / sm ** 2 + 1 / sa ** 2)
+    wr = (1 / sm ** 2) / (1 / sm ** 2 + 1 / sr ** 2)
+    along2 = wa * along + (1 - wa) * a0
+    rad2 = wr * rad + (1 - wr) * r0
+    return along2 * axis + (perp / rad * rad2 if rad > 1e-6 else 0.0)
+
+
 def place_skeleton(cal_pos: np.ndarray, joints: np.ndarray, axes: np.ndarray, sites, scale: float,
                    c0: np.ndarray, iters: int = 8) -> tuple[np.ndarray, float]:
     """Refine the skeleton's placement c among the sensors at calibration.

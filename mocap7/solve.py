@@ -252,7 +252,13 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True) -> C.
         j = bones[k]
         if j < 0:
             continue
-        mount_off[k] = Q.inv_rotate(grot_T[j], cal_pos[k] - c - P_act[j])
+        off_w = cal_pos[k] - c - P_act[j]                    # world T-pose frame
+        if s in C.SITE_DISTANCE:
+            # far from the transmitter the field's distortion bends the T-pose: weigh the
+            # measured distances along / away from the bone against the strap site's
+            r_tx = float(np.linalg.norm(cal_pos_tx[k]))
+            off_w = C.blend_with_site(off_w, _site_axis(character, s, grot_T, gpos_T), s, scale, r_tx)
+        mount_off[k] = Q.inv_rotate(grot_T[j], off_w)
         mount_rot[k] = Q.mul(Q.conj(grot_T[j]), cal_q[k])
     # floor: the character's own floor (its T-pose as defined) unless its feet are below y = 0,
     # scaled with the actor's legs
