@@ -789,7 +789,7 @@ def _keep_above_floor(character, side, g_foot, p_ankle, gpos_T, grot_T):
 
 
 WRIST_SIGMA_DEG = (60.0, 30.0, 60.0)   # twist about the forearm (pronation), deviation, flexion
-SWIVEL_SAMPLES = 24
+SWIVEL_SAMPLES = 12
 
 
 def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft, K=SWIVEL_SAMPLES):
