@@ -788,7 +788,7 @@ def _keep_above_floor(character, side, g_foot, p_ankle, gpos_T, grot_T):
     return out, float(np.mean(lift > 0.002))
 
 
-WRIST_SIGMA_DEG = (60.0, 30.0, 60.0)   # twist about the forearm (pronation), deviation, flexion
+WRIST_SIGMA_DEG = (60.0, 40.0, 80.0)   # human ranges: pronation (twist about the forearm), deviation, flexion
 SWIVEL_SAMPLES = 12
 
 
