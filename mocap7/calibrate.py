@@ -86,36 +86,6 @@ def blend_with_site(off: np.ndarray, axis: np.ndarray, site: str, scale: float, 
     return along2 * axis + (perp / rad * rad2 if rad > 1e-6 else 0.0)
 
 
-def place_skeleton(cal_pos: np.ndarray, joints: np.ndarray, axes: np.ndarray, sites, scale: float,
-                   c0: np.ndarray, iters: int = 8) -> tuple[np.ndarray, float]:
-    """Refine the skeleton's placement c among the sensors at calibration.
-
-    cal_pos (S, 3) sensor positions, joints (S, 3) their bones' T-pose joint
-    positions and axes (S, 3) unit bone axes (world, metres, before c).
-    Minimises sum(((along - a)/sa)^2 + ((radial - r)/sr)^2) over c by
-    Gauss-Newton from c0. Returns (c, rms of the normalised residuals)."""
-    c = np.asarray(c0, dtype=float).copy()
-    a_r = np.array([SITE_DISTANCE[s] for s in sites]) * scale
-    sa, sr = SITE_SIGMA
-    rms = 0.0
-    for _ in range(iters):
-        v = cal_pos - c - joints
-        along = np.sum(v * axes, axis=-1)
-        perp = v - along[:, None] * axes
-        rad = np.linalg.norm(perp, axis=-1)
-        res = np.concatenate([(along - a_r[:, 0]) / sa, (rad - a_r[:, 1]) / sr])
-        # d along / dc = -axis ; d rad / dc = -perp/|perp|
-        Ja = -axes / sa
-        Jr = -(perp / np.maximum(rad, 1e-6)[:, None]) / sr
-        Jm = np.concatenate([Ja, Jr])
-        step, *_ = np.linalg.lstsq(Jm, -res, rcond=None)
-        c = c + np.clip(step, -0.05, 0.05)
-        rms = float(np.sqrt(np.mean(res ** 2)))
-        if np.linalg.norm(step) < 1e-5:
-            break
-    return c, rms
-
-
 @dataclass
 class Calibration:
     window: tuple[int, int]
