@@ -54,6 +54,7 @@ class SolveOptions:
     foot_lock: bool = True
     floor: bool = True                 # feet never through the floor
     elbow_swivel: str = "wrist"        # wrist: the most probable wrist; normal: the paper's normal vector
+    knee_foot_share: float = 0.6       # the knee's hinge axis: this share from the foot, the rest from the pelvis
     from_s: float | None = None
     to_s: float | None = None
     fps: float | None = None
@@ -427,6 +428,11 @@ def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep) 
             _, _, hinge_T = _limb_axes(character, side, limb, gpos_T)
             g_end = tg[f"g_{side}_hand"] if limb == "arm" else bone_from(end_site)[0]
             n = Q.rotate(Q.mul(g_end, Q.conj(grot_T[roles[end_role]])), np.broadcast_to(hinge_T, (F, 3)))
+            if limb == "leg" and opts.knee_foot_share < 1.0:
+                # the knee points between the foot and the pelvis: the shank turns with the
+                # foot, the thigh with the hips (tibial and hip rotation share the turn)
+                nh = Q.rotate(Q.mul(tg["g_h"], Q.conj(grot_T[roles["hips"]])), np.broadcast_to(hinge_T, (F, 3)))
+                n = opts.knee_foot_share * _unit(n) + (1.0 - opts.knee_foot_share) * nh
             tg[f"n_{side}_{limb}"] = _unit(n)
         g_foot, p_ankle = bone_from(f"{side}_foot")
         p_ankle = p_ankle / r_leg
