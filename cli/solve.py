@@ -95,9 +95,11 @@ def _stage_bar():
 @click.option("-j", "--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Parallel processes for many takes.")
 @click.option("--from-list", is_flag=True, help="Read take paths from stdin, one per line.")
 @click.option("--scheduler", default=None, metavar="ADDRESS", help="Send the takes to a Dask scheduler (mocap7[dask]).")
+@click.option("--rate", "raw_rate", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Measurement rate of a raw .fob capture given instead of a log (Hz).")
 @domain_errors
 def solve_cmd(takes, out, character, maps, map_file, calibration, from_s, to_s, fps, smooth, no_foot_lock,
-              report, as_json, fmt, name, embed, replace_animations, jobs, from_list, scheduler):
+              report, as_json, fmt, name, embed, replace_animations, jobs, from_list, scheduler, raw_rate):
     """Filter, calibrate and solve takes into animation on a character.
 
     \b
@@ -105,6 +107,7 @@ def solve_cmd(takes, out, character, maps, map_file, calibration, from_s, to_s, 
     mocap7 solve take01.m7 --character hero.glb -o take01.glb
     mocap7 record ... -o - | mocap7 solve - -o - > take.bvh
     mocap7 solve session/*.m7 -o out/ --jobs 2
+    mocap7 solve capture.fob --rate 30 -o capture.bvh
     """
     from mocap7 import batch
     from mocap7.solve import SolveOptions, solve_take
@@ -131,7 +134,8 @@ def solve_cmd(takes, out, character, maps, map_file, calibration, from_s, to_s, 
         ch = load_character(character, m or None, map_file)
         s = solve_take(paths[0], out, ch, SolveOptions(**opts), report_path=report, name=name,
                        embed=embed, replace_animations=replace_animations, fmt=fmt,
-                       progress=_stage_bar() if (not STATE.quiet and sys.stderr.isatty()) else None)
+                       progress=_stage_bar() if (not STATE.quiet and sys.stderr.isatty()) else None,
+                       raw_rate_hz=raw_rate)
         for w in s["warnings"]:
             say(f"mocap7: warning: {w}")
         if as_json:
@@ -150,7 +154,7 @@ def solve_cmd(takes, out, character, maps, map_file, calibration, from_s, to_s, 
         raise click.BadParameter(f"{out} is not a directory", param_hint="-o")
     fmt = fmt or "bvh"
     plan = batch.plan(paths, out, fmt, character=character, maps=m, map_file=map_file, options=opts,
-                      embed=embed, replace_animations=replace_animations)
+                      embed=embed, replace_animations=replace_animations, raw_rate_hz=raw_rate)
     if report:
         say("mocap7: warning: --report is per take; in a batch each take's report is written beside its output")
         for j in plan:

@@ -28,6 +28,7 @@ class BatchJob:
     embed: bool = False
     replace_animations: bool = False
     force: bool = True
+    raw_rate_hz: float | None = None     # for raw .fob captures given instead of logs
 
 
 _CHAR_CACHE: dict = {}
@@ -50,7 +51,8 @@ def run_one(job: BatchJob) -> dict:
     try:
         ch = _character(job.character, job.maps, job.map_file)
         s = solve_take(job.take, job.output, ch, SolveOptions(**job.options), report_path=job.report,
-                       embed=job.embed, replace_animations=job.replace_animations, force=job.force)
+                       embed=job.embed, replace_animations=job.replace_animations, force=job.force,
+                       raw_rate_hz=job.raw_rate_hz)
         out.update(ok=True, frames=s["frames"], warnings=s["warnings"])
     except Mocap7Error as e:
         out.update(error=str(e), exit_code=e.exit_code)

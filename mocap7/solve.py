@@ -908,7 +908,7 @@ def output_format(path: str, fmt: str | None = None) -> str:
 def solve_take(take: str, out: str, character=None, opts: SolveOptions | None = None, *,
                report_path: str | None = None, name: str | None = None, embed: bool = False,
                replace_animations: bool = False, force: bool = True, fmt: str | None = None,
-               progress=None) -> dict:
+               progress=None, raw_rate_hz: float | None = None) -> dict:
     """Read a take (log path or '-'), solve it on `character` (a Character or
     None for the default) and write `out` (BVH, GLB or glTF by extension;
     '-' writes BVH to stdout). Outputs are replaced atomically. Returns a
@@ -917,7 +917,7 @@ def solve_take(take: str, out: str, character=None, opts: SolveOptions | None = 
     import json
     import os
 
-    from . import bvh, m7log
+    from . import bvh
     from .character import default_character
     from .fileio import atomic_output, check_output_path
 
@@ -929,7 +929,7 @@ def solve_take(take: str, out: str, character=None, opts: SolveOptions | None = 
     tick = progress or (lambda stage, f: None)
     t0 = time.perf_counter()
     tick("read", 0.0)
-    streams = m7log.read_streams(take)
+    streams = read_take(take, raw_rate_hz)
     t_read = time.perf_counter() - t0
     ch = character if character is not None else default_character()
     res = solve_streams(streams, ch, opts, progress=tick)
@@ -961,6 +961,25 @@ def solve_take(take: str, out: str, character=None, opts: SolveOptions | None = 
         with atomic_output(report_path, force=True) as f:
             f.write(data)
     return summary
+
+
+def read_take(take: str, raw_rate_hz: float | None = None):
+    """SensorStreams of a take: a `.m7` log ('-' is stdin), or a raw byte
+    capture of a 7-bird flock in group mode (POSITION/QUATERNION, 144 in,
+    FORWARD) whose measurement rate must be given (raw bytes carry none)."""
+    from . import importer, m7log
+    from .fileio import check_input_path
+    if take == "-":
+        return m7log.read_streams(take)
+    check_input_path(take, "take")
+    with open(take, "rb") as f:
+        head = f.read(len(m7log.MAGIC))
+    if head == m7log.MAGIC or take.endswith(".m7") or not head:
+        return m7log.read_streams(take)
+    if not raw_rate_hz:
+        raise DataError(f"{take}: not a mocap7 log (a raw .fob capture needs its rate: --rate HZ, "
+                        "or import it first with `mocap7 import`)")
+    return importer.open_take(take, rate_hz=raw_rate_hz)
 
 
 def _json_default(o):

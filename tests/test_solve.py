@@ -270,3 +270,16 @@ def test_output_replaced_atomically_on_failure(tmp_path):
     r = run("solve", TAKE, "-o", str(out), "--calibration", "100-200")
     assert r.returncode != 0
     assert out.read_text() == "old contents\n"
+
+
+def test_raw_capture_with_its_rate(tmp_path):
+    """A raw group-mode byte capture (as taken by another program) solves with --rate."""
+    header, raw = m7log.read_raw(TAKE)
+    fob = tmp_path / "take.fob"
+    fob.write_bytes(raw)
+    out = tmp_path / "raw.bvh"
+    r = run("solve", str(fob), "-o", str(out))
+    assert r.returncode == 4 and "--rate" in r.stderr.decode() and not out.exists()
+    r = run("solve", str(fob), "--rate", "30", "-o", str(out))
+    assert r.returncode == 0, r.stderr.decode()
+    assert bvh.load(str(out)).frames == 229
