@@ -437,7 +437,7 @@ def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep) 
         g_foot, p_ankle = bone_from(f"{side}_foot")
         p_ankle = p_ankle / r_leg
         if opts.foot_lock:
-            p_ankle, contact = _foot_lock(p_ankle, g_foot, rate_hz, gpos_T[roles[f"{side}_foot"]])
+            p_ankle, contact = _foot_lock(p_ankle, rate_hz)
             irep[f"{side}_foot_contact_fraction"] = round(float(contact.mean()), 4)
         if opts.floor:
             p_ankle, lifted = _keep_above_floor(character, side, g_foot, p_ankle, gpos_T, grot_T)
@@ -674,14 +674,10 @@ def _bend_chain(sk, top, bottom, D_top, D_bottom, grot_T, gpos_T, set_global, G,
 
 
 def _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_chest, sgn):
-    """Lift the clavicle towards the hand when it rises above the shoulder or
-    crosses the body: a share of the swing from the T-pose clavicle direction
-    to the direction of the wrist, limited."""
-    par = sk.parents[cl]
+    """Lift the clavicle when the hand rises above the shoulder (up to 30 deg)
+    and swing it forward when the hand crosses the body or reaches forward
+    (up to 25 deg), in the chest's frame."""
     base = P[:, cl]
-    # T-pose direction of the clavicle, carried by the chest
-    d_T = gpos_T[ua] - gpos_T[cl]
-    d_cur = Q.rotate(D_chest, np.broadcast_to(d_T, base.shape))
     to_hand = p_wrist - base
     # in the chest's T-pose frame
     loc_hand = Q.inv_rotate(D_chest, to_hand)
@@ -698,7 +694,6 @@ def _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_chest, sg
     qy = Q.from_axis_angle(np.broadcast_to(ax_prot, base.shape), np.minimum(prot, np.radians(25)))
     Dl = Q.mul(D_chest, Q.mul(qy, qz))
     set_global(cl, Q.mul(Dl, grot_T[cl]))
-    del d_cur, par
 
 
 def _solve_limb(sk, a, b, c, target, g_end, grot_T, gpos_T, G, P, set_global, ensure, *, bend_motion, kind,
@@ -844,7 +839,7 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
     return np.cos(ph)[:, None] * a + np.sin(ph)[:, None] * b
 
 
-def _foot_lock(p_ankle, g_foot, rate_hz, ankle_T):
+def _foot_lock(p_ankle, rate_hz):
     """Pin the ankle while the foot is planted; smooth release.
 
     Planted: ankle speed below 0.15 m/s and height within 4 cm of the foot's
