@@ -311,33 +311,47 @@ def chain_matrix(gpos_T, parents, chain) -> np.ndarray:
     return A
 
 
+YAW_PRIOR_RAD = 0.03   # the hand line gives the heading to a few degrees; the strap sites refine it
+
+
 def place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c0, fit_ratios=True, iters=20,
-                r0: float = 1.0):
+                r0: float = 1.0, fit_yaw: bool = False):
     """Fit the actor at calibration: the skeleton's placement c and the
     actor/character ratios of legs, arms and spine, from the sensors and the
     strap sites' distances (least squares, Gauss-Newton).
 
     cal_pos (S, 3) sensor positions (world, metres); bones (S,) joint per
     sensor; axes (S, 3) bone axes; gpos_T (J, 3) character T-pose positions
-    (metres); chain (J,) chain index per joint. Returns (c, ratios (3,),
-    actor T-pose positions (J, 3) without c, rms)."""
+    (metres); chain (J,) chain index per joint. With fit_yaw the heading is
+    refined too: the sensors turn about the vertical through their centroid
+    by -yaw. Returns (c, ratios (3,), actor T-pose positions (J, 3) without
+    c, rms, A) -- and the yaw (radians) last when fit_yaw."""
     A = chain_matrix(gpos_T, parents, chain)
     a_r = np.array([SITE_DISTANCE[s] for s in sites]) * scale
     sa, sr = SITE_SIGMA
     bones = np.asarray(bones)
 
+    centre = cal_pos.mean(axis=0)
+
     def residual(x):
-        c, r = x[:3], x[3:]
+        c, r = x[:3], x[3:6]
+        pos = cal_pos
+        if fit_yaw:
+            cy, sy = np.cos(-x[6]), np.sin(-x[6])
+            d = cal_pos - centre
+            pos = centre + np.stack([cy * d[:, 0] + sy * d[:, 2], d[:, 1], -sy * d[:, 0] + cy * d[:, 2]], -1)
         P = np.einsum("k,kjd->jd", r, A)
-        v = cal_pos - c - P[bones]
+        v = pos - c - P[bones]
         along = np.sum(v * axes, axis=-1)
         rad = np.linalg.norm(v - along[:, None] * axes, axis=-1)
         res = [(along - a_r[:, 0]) / sa, (rad - a_r[:, 1]) / sr]
         # each chain near the actor/character height ratio r0 unless the sensors say otherwise
         res.append((r - r0) / ((RATIO_PRIOR_SIGMA * r0) if fit_ratios else 1e-6))
+        if fit_yaw:
+            res.append(np.array([x[6] / YAW_PRIOR_RAD]))
         return np.concatenate(res)
 
-    x = np.concatenate([np.asarray(c0, dtype=float), np.full(3, float(r0))])
+    x = np.concatenate([np.asarray(c0, dtype=float), np.full(3, float(r0))] + ([np.zeros(1)] if fit_yaw else []))
     for _ in range(iters):
         res0 = residual(x)
         Jm = np.empty((res0.size, x.size))
@@ -347,10 +361,14 @@ def place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c0, 
             Jm[:, i] = (residual(x + dx) - res0) / 1e-5
         step, *_ = np.linalg.lstsq(Jm, -res0, rcond=None)
         step[:3] = np.clip(step[:3], -0.05, 0.05)
-        step[3:] = np.clip(step[3:], -0.1 * r0, 0.1 * r0)
+        step[3:6] = np.clip(step[3:6], -0.1 * r0, 0.1 * r0)
+        if fit_yaw:
+            step[6] = np.clip(step[6], -0.05, 0.05)
         x = x + step
         if np.linalg.norm(step) < 1e-6:
             break
     res = residual(x)
-    c, r = x[:3], x[3:]
-    return c, r, np.einsum("k,kjd->jd", r, A), float(np.sqrt(np.mean(res[:-3] ** 2))), A
+    c, r = x[:3], x[3:6]
+    n_site = 2 * len(sites)
+    out = (c, r, np.einsum("k,kjd->jd", r, A), float(np.sqrt(np.mean(res[:n_site] ** 2))), A)
+    return out + (float(x[6]),) if fit_yaw else out

@@ -235,6 +235,18 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True) -> C.
     use = [k for k, s in enumerate(sites) if bones[k] >= 0 and s in C.SITE_DISTANCE
            and not (s == "chest" and not chest_ok)]
     axes = np.array([_site_axis(character, sites[k], grot_T, gpos_T) for k in use])
+    # the heading: the hand line's, refined by all the strap sites (an asymmetric hand
+    # strap turns the hand line by a degree or two); the world turns with it
+    *_, yaw = C.place_actor(cal_pos[use], [bones[k] for k in use], [sites[k] for k in use], axes,
+                            gpos_T, character.skeleton.parents, chain, scale, c, r0=r0, fit_yaw=True)
+    q_yaw = Q.from_axis_angle(np.array([0.0, 1.0, 0.0]), -yaw)
+    centre = cal_pos[use].mean(axis=0)
+    R_wt = Q.mul(q_yaw, R_wt)
+    cal_pos = Q.rotate(q_yaw, cal_pos - centre) + centre
+    cal_q = Q.mul(np.broadcast_to(q_yaw, cal_q.shape), cal_q)
+    # the rotation about the centroid also shifts the origin: fold it into the translation below
+    shift = centre - Q.rotate(q_yaw, centre)
+    notes.append(f"heading refined by {np.degrees(yaw):+.2f} deg from the hand line")
     c, r_fit, _, rms, A = C.place_actor(cal_pos[use], [bones[k] for k in use], [sites[k] for k in use], axes,
                                         gpos_T, character.skeleton.parents, chain, scale, c, r0=r0)
     r_used = np.where(np.abs(r_fit - 1.0) < C.RATIO_SNAP, 1.0, r_fit)
@@ -265,7 +277,7 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True) -> C.
     # scaled with the actor's legs
     floor = _character_floor(character, gpos_T, grot_T)
     dy = -floor * r_used[0]
-    t_wt = -c + np.array([0.0, dy, 0.0])
+    t_wt = -c + shift + np.array([0.0, dy, 0.0])
     actor = {"height_m": float(character.height_m * r_used[0]) if hasattr(character, "height_m") else 0.0,
              "leg_ratio_measured": float(r_fit[0]), "arm_ratio_measured": float(r_fit[1]),
              "spine_ratio_measured": float(r_fit[2]),
