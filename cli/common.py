@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import functools
 import sys
+from typing import NoReturn
 
 import click
 
@@ -24,7 +25,7 @@ def say(msg: str) -> None:
         click.echo(msg, err=True)
 
 
-def fail(msg: str, code: int) -> "NoReturn":  # noqa: F821
+def fail(msg: str, code: int) -> NoReturn:
     click.echo(f"mocap7: error: {msg}", err=True)
     sys.exit(code)
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 from .errors import Mocap7Error, UsageError
 
@@ -144,7 +144,3 @@ def summary(results: list[dict]) -> dict:
             "frames": sum(r["frames"] for r in results),
             "seconds": round(sum(r["seconds"] for r in results), 3),
             "results": results}
-
-
-def job_to_dict(j: BatchJob) -> dict:
-    return asdict(j)

@@ -184,15 +184,6 @@ def between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return q / norm(q)[..., None]
 
 
-def nlerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Normalised linear interpolation (cheap slerp for angles below ~90 deg)."""
-    t = np.asarray(t, dtype=float)[..., None]
-    d = dot(a, b)[..., None]
-    b = np.where(d < 0, -b, b)
-    q = a * (1.0 - t) + b * t
-    return q / norm(q)[..., None]
-
-
 def unroll(q: np.ndarray, axis: int = 0) -> np.ndarray:
     """Make a sequence sign-continuous along `axis` (q and -q are one rotation)."""
     q = np.moveaxis(np.array(q, dtype=float), axis, 0)

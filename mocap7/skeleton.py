@@ -114,12 +114,3 @@ def rest_fk(skel: Skeleton, local_rot: np.ndarray | None = None):
         local_rot = Q.identity((skel.n,))
     g, p = fk(skel, local_rot[None], skel.offsets[None])
     return g[0], p[0]
-
-
-def local_from_global(skel: Skeleton, grot: np.ndarray) -> np.ndarray:
-    """Inverse of the rotation part of FK: global (F, J, 4) -> local (F, J, 4)."""
-    loc = np.empty_like(grot)
-    for j in range(skel.n):
-        p = skel.parents[j]
-        loc[:, j] = grot[:, j] if p < 0 else Q.inv_mul(grot[:, p], grot[:, j])
-    return loc

@@ -2,7 +2,6 @@
 import json
 import os
 import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -10,7 +9,7 @@ import pytest
 from mocap7 import bvh, m7log
 from mocap7 import quat as Q
 from mocap7.character import character_from_skeleton, default_character
-from mocap7.errors import CalibrationError, CharacterError, DataError, UsageError
+from mocap7.errors import CalibrationError, DataError, UsageError
 from mocap7.evaluate import evaluate
 from mocap7.simulate import simulate
 from mocap7.skeleton import Motion, fk_motion
