@@ -146,6 +146,13 @@ def parse(text: str, source: str = "BVH") -> Motion:
     got = vals.size // nch
     if got < nframes:
         raise DataError(f"{source}: BVH declares {nframes} frames but holds {got} (truncated?)")
+    # one frame per line: a row with the wrong number of values is a broken file,
+    # even when the total happens to divide by the channel count
+    counts = np.fromiter((len(ln.split()) for ln in body.splitlines() if ln.strip()), dtype=np.int64)
+    bad = np.nonzero(counts[:nframes] != nch)[0]
+    if bad.size:
+        raise DataError(f"{source}: BVH frame {int(bad[0])} has {int(counts[bad[0]])} values, "
+                        f"the hierarchy declares {nch} channels")
     data = vals.reshape(got, nch)[:nframes]
     skel = Skeleton(names, np.array(parents), np.array(offsets), channels, end_sites)
     skel.units_m = guess_units_m(skel)
@@ -326,8 +333,13 @@ def format_table(values: np.ndarray, decimals: int = 5) -> bytes:
     return out.tobytes()
 
 
+def _frame_time_text(frame_time: float) -> str:
+    """The frame time with 10 significant digits, trailing zeros kept."""
+    return np.format_float_positional(float(frame_time), precision=10, unique=False, fractional=False, trim="k")
+
+
 def dumps_header(skel: Skeleton, frames: int, frame_time: float) -> bytes:
-    return (hierarchy_text(skel) + f"MOTION\nFrames: {frames}\nFrame Time: {frame_time:.10g}\n").encode()
+    return (hierarchy_text(skel) + f"MOTION\nFrames: {frames}\nFrame Time: {_frame_time_text(frame_time)}\n").encode()
 
 
 def write(path: str, motion: Motion, decimals: int = 4, force: bool = True) -> None:
