@@ -34,23 +34,27 @@ def soft_reach(d: np.ndarray, d_max: np.ndarray, soft: float) -> np.ndarray:
     return np.where(d < k, d, k + soft * (1.0 - np.exp(-over / soft)))
 
 
-def two_bone(base: np.ndarray, target: np.ndarray, L1: float, L2: float,
+def two_bone(base: np.ndarray, target: np.ndarray, L1, L2,
              bend_dir: np.ndarray, soft: float = 0.0, min_angle: float = 0.0):
-    """Solve a two-bone limb.
+    """Solve two-bone limbs.
 
-    base, target: (F, 3); L1, L2: segment lengths; bend_dir: (F, 3) the
-    direction the middle joint should point to (any length, only its part
-    perpendicular to the base->target axis is used); soft: soft-reach
-    distance; min_angle: the smallest interior angle allowed (radians; the
-    limb cannot fold tighter). Returns (mid (F,3), end (F,3), interior angle
-    psi (F,), reach ratio L3/(L1+L2) before clamping (F,))."""
+    base, target: (..., F, 3); L1, L2: segment lengths (floats, or arrays
+    broadcasting against (..., F), e.g. (n, 1) for n limbs at once);
+    bend_dir: (..., F, 3) the direction the middle joint should point to
+    (any length, only its part perpendicular to the base->target axis is
+    used); soft: soft-reach distance; min_angle: the smallest interior
+    angle allowed (radians; the limb cannot fold tighter). Returns (mid
+    (..., F, 3), end (..., F, 3), interior angle psi (..., F), reach ratio
+    L3/(L1+L2) before clamping (..., F), the limb plane's normal (..., F, 3))."""
     axis = target - base
     d = Q.norm(axis)
-    u = axis / np.maximum(d, 1e-12)[:, None]
+    u = axis / np.maximum(d, 1e-12)[..., None]
+    L1 = np.asarray(L1, dtype=float)
+    L2 = np.asarray(L2, dtype=float)
     dmax = L1 + L2
     # the tightest fold allowed: interior angle >= min_angle
-    dmin = np.sqrt(max(L1 * L1 + L2 * L2 - 2 * L1 * L2 * np.cos(min_angle), 0.0))
-    dmin = max(dmin, abs(L1 - L2) + 1e-9)
+    dmin = np.sqrt(np.maximum(L1 * L1 + L2 * L2 - 2 * L1 * L2 * np.cos(min_angle), 0.0))
+    dmin = np.maximum(dmin, np.abs(L1 - L2) + 1e-9)
     de = soft_reach(d, dmax, soft)
     de = np.maximum(de, dmin)
     cos_psi = np.clip((L1 * L1 + L2 * L2 - de * de) / (2 * L1 * L2), -1.0, 1.0)
@@ -61,37 +65,28 @@ def two_bone(base: np.ndarray, target: np.ndarray, L1: float, L2: float,
     # bend direction perpendicular to the axis
     b = bend_dir - Q.dot(bend_dir, u)[..., None] * u
     bn = Q.norm(b)
-    # degenerate: pick any perpendicular
-    fallback = Q.cross(u, np.array([0.0, 0.0, 1.0]))
-    fb2 = Q.cross(u, np.array([1.0, 0.0, 0.0]))
-    fallback = np.where(np.linalg.norm(fallback, axis=-1, keepdims=True) < 1e-6, fb2, fallback)
-    b = np.where((bn < 1e-9)[:, None], fallback, b)
-    b = _unit(b)
-    mid = base + L1 * (cos_a[:, None] * u + sin_a[:, None] * b)
-    end = base + de[:, None] * u
+    degenerate = bn < 1e-9
+    if np.any(degenerate):
+        # pick any perpendicular
+        fallback = Q.cross(u, np.array([0.0, 0.0, 1.0]))
+        fb2 = Q.cross(u, np.array([1.0, 0.0, 0.0]))
+        fallback = np.where(Q.norm(fallback)[..., None] < 1e-6, fb2, fallback)
+        b = np.where(degenerate[..., None], fallback, b)
+        bn = Q.norm(b)
+    b = b / np.maximum(bn, 1e-12)[..., None]
+    mid = base + L1[..., None] * (cos_a[..., None] * u + sin_a[..., None] * b)
+    end = base + de[..., None] * u
     return mid, end, psi, d / dmax, Q.cross(b, u)
 
 
 def frame_rotation(a_from: np.ndarray, b_from: np.ndarray, a_to: np.ndarray, b_to: np.ndarray) -> np.ndarray:
     """The rotation taking the frame spanned by (a_from, b_from) to the one by
     (a_to, b_to): a maps exactly onto a, b onto the part of b perpendicular
-    to a. All (F, 3) (or broadcastable); returns (F, 4).
+    to a. All (..., 3), broadcasting; returns (..., 4).
 
-    Built as the shortest arc a_from -> a_to followed by the twist about
-    a_to that brings the carried b onto b_to (no matrices)."""
-    q1 = Q.between(np.broadcast_to(a_from, np.broadcast_shapes(np.shape(a_from), np.shape(a_to))), a_to)
-    at = _unit(a_to)
-    b1 = Q.rotate(q1, np.broadcast_to(b_from, at.shape))
-    # components perpendicular to a_to
-    b1 = b1 - Q.dot(b1, at)[..., None] * at
-    bt = b_to - Q.dot(b_to, at)[..., None] * at
-    s = np.sum(Q.cross(b1, bt) * at, -1)
-    c = Q.dot(b1, bt)
-    half = 0.5 * np.arctan2(s, c)
-    tw = np.empty(at.shape[:-1] + (4,))
-    tw[..., 0] = np.cos(half)
-    tw[..., 1:] = at * np.sin(half)[..., None]
-    return Q.mul(tw, q1)
+    The quaternion of the target frame times the inverse of the source's
+    (each from its orthonormal basis, quat.from_frame)."""
+    return Q.mul(Q.from_frame(a_to, b_to), Q.conj(Q.from_frame(a_from, b_from)))
 
 
 def limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T, normal):

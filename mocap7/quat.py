@@ -36,8 +36,39 @@ def conj(q: np.ndarray) -> np.ndarray:
 inv = conj  # for unit quaternions
 
 
+def _right_matrix(b: np.ndarray) -> np.ndarray:
+    """M (..., 4, 4) with a * b == a @ M, for quaternions b (..., 4)."""
+    w, x, y, z = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack([np.stack([w, x, y, z], -1), np.stack([-x, w, -z, y], -1),
+                     np.stack([-y, z, w, -x], -1), np.stack([-z, -y, x, w], -1)], -2)
+
+
+def _left_matrix(a: np.ndarray) -> np.ndarray:
+    """N (..., 4, 4) with a * b == b @ N, for quaternions a (..., 4)."""
+    w, x, y, z = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    return np.stack([np.stack([w, x, y, z], -1), np.stack([-x, w, z, -y], -1),
+                     np.stack([-y, -z, w, x], -1), np.stack([-z, y, -x, w], -1)], -2)
+
+
+def _one_per_row(a: np.ndarray, b: np.ndarray) -> bool:
+    """b holds one quaternion (or vector) per leading index of a: a (..., F, k), b (..., 1, k')."""
+    return a.ndim == b.ndim >= 3 and b.shape[-2] == 1 and a.shape[-2] > 1
+
+
 def mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a*b (b applied first)."""
+    """Hamilton product a*b (b applied first).
+
+    A product of many quaternions with one constant quaternion (or one per
+    leading index: (n, F, 4) with (n, 1, 4)) is a single matrix product
+    (..., 4) @ (4, 4), the common case in the IK."""
+    if b.ndim == 1 and a.ndim > 1:
+        return a @ _right_matrix(b)
+    if a.ndim == 1 and b.ndim > 1:
+        return b @ _left_matrix(a)
+    if _one_per_row(a, b):
+        return a @ _right_matrix(b[..., 0, :])
+    if _one_per_row(b, a):
+        return b @ _left_matrix(a[..., 0, :])
     aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
     out = np.empty(np.broadcast_shapes(a.shape, b.shape))
@@ -81,6 +112,10 @@ def mul_inv(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate vectors v (..., 3) by unit quaternions q (..., 4)."""
+    if q.ndim == 1 and v.ndim > 1:
+        return v @ to_matrix(q).T
+    if _one_per_row(v, q):
+        return v @ np.swapaxes(to_matrix(q[..., 0, :]), -1, -2)
     w = q[..., :1]
     u = q[..., 1:]
     t = cross(u, v)
@@ -126,6 +161,33 @@ def from_matrix(m: np.ndarray) -> np.ndarray:
     q = np.take_along_axis(cand, k[..., None, None], axis=-2)[..., 0, :]
     q = normalize(q)
     return q * np.where(q[..., :1] < 0, -1.0, 1.0)
+
+
+def from_frame(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The rotation taking the basis (X, Y, Z) to the right-handed frame
+    (x, y', x cross y') with y' the part of y perpendicular to x (..., 3,
+    any lengths). Each component is 0.5 sqrt(1 +- the matrix diagonal) with
+    the sign of the matching off-diagonal difference: no branches; the
+    error is about 1e-8 rad only within 1e-8 of a half turn. w >= 0."""
+    x = x / norm(x)[..., None]
+    y = y - dot(y, x)[..., None] * x
+    y = y / norm(y)[..., None]
+    z = cross(x, y)
+    m00, m10, m20 = x[..., 0], x[..., 1], x[..., 2]
+    m01, m11, m21 = y[..., 0], y[..., 1], y[..., 2]
+    m02, m12, m22 = z[..., 0], z[..., 1], z[..., 2]
+    q = np.empty(x.shape[:-1] + (4,))
+    q[..., 0] = 1.0 + m00 + m11 + m22
+    q[..., 1] = 1.0 + m00 - m11 - m22
+    q[..., 2] = 1.0 - m00 + m11 - m22
+    q[..., 3] = 1.0 - m00 - m11 + m22
+    np.maximum(q, 0.0, out=q)
+    np.sqrt(q, out=q)
+    q *= 0.5
+    q[..., 1] = np.copysign(q[..., 1], m21 - m12)
+    q[..., 2] = np.copysign(q[..., 2], m02 - m20)
+    q[..., 3] = np.copysign(q[..., 3], m10 - m01)
+    return q
 
 
 def from_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:

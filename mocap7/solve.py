@@ -381,15 +381,16 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
     F = wpos.shape[0]
     irep: dict = {}
     tg = _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep)
+    # joints the IK leaves alone keep their T-pose rotation and offset: filled once here
     loc = np.empty((F, sk.n, 4))
+    loc[:] = np.asarray(character.tpose, dtype=float)
     trans = np.empty((F, sk.n, 3))
+    trans[:] = sk.offsets
     acc: dict = {}
     for a in range(0, F, block):
         b = min(F, a + block)
         sub = {k: (v[a:b] if isinstance(v, np.ndarray) else v) for k, v in tg.items()}
-        bl, bt, brep = _ik_block(character, cal, sub, opts, chest_ok)
-        loc[a:b] = bl
-        trans[a:b] = bt
+        brep = _ik_block(character, cal, sub, opts, chest_ok, loc[a:b], trans[a:b])
         for k, v in brep.items():
             acc[k] = acc.get(k, 0.0) + v * (b - a)
         if progress is not None:
@@ -458,8 +459,10 @@ def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep) 
     return tg
 
 
-def _ik_block(character, cal, tg, opts, chest_ok):
-    """The IK of one block of frames (see solve_ik). Returns loc, trans, report values."""
+def _ik_block(character, cal, tg, opts, chest_ok, loc, trans):
+    """The IK of one block of frames (see solve_ik): writes the joints it
+    solves into loc (F, J, 4) and trans (F, J, 3, character units), which
+    hold the T-pose elsewhere. Returns report values."""
     sk = character.skeleton
     um = sk.units_m
     roles = character.roles
@@ -469,7 +472,7 @@ def _ik_block(character, cal, tg, opts, chest_ok):
     irep: dict = {}
     kin = _Kin(sk, tpose_local, F)
     G, P = kin.G, kin.P
-    set_global, ensure, fk_from = kin.set_global, kin.ensure, kin.refresh
+    set_global, fk_from = kin.set_global, kin.refresh
 
     r_arm = cal.ratios.get("arm", 1.0)
     r_sp = cal.ratios.get("spine", 1.0)
@@ -502,43 +505,38 @@ def _ik_block(character, cal, tg, opts, chest_ok):
         # six sensors: the chest takes a share of the hips-to-head rotation
         D_c = Q.slerp(D_h, D_head, np.full(F, 0.6))
         p_c = None
-    _bend_chain(sk, hips, chest, D_h, D_c, grot_T, gpos_T, set_global, G, P, p_c, irep, "spine")
+    _bend_chain(sk, hips, chest, D_h, D_c, grot_T, gpos_T, kin, p_c, irep, "spine")
     # the head in human range of the chest (the neck chain shares what is left)
     D_head = Q.mul(D_c, _clamp_angle(Q.mul(Q.conj(D_c), D_head), np.radians(NECK_LIMIT_DEG)))
-    _bend_chain(sk, chest, head, D_c, D_head, grot_T, gpos_T, set_global, G, P, p_head, irep, "neck")
+    _bend_chain(sk, chest, head, D_c, D_head, grot_T, gpos_T, kin, p_head, irep, "neck")
     # everything else hanging off the trunk keeps its T-pose locals until solved
-    # ---- limbs
-    reach: dict = {}
+    # ---- limbs: the hands' targets (retargeted about the shoulders), the clavicles, then all four limbs at once
+    limbs = []
     for side, sgn in (("left", 1.0), ("right", -1.0)):
-        # arm
         ua, fa, hd = roles[f"{side}_upper_arm"], roles[f"{side}_forearm"], roles[f"{side}_hand"]
         cl = roles.get(f"{side}_shoulder")
         g_hand, p_wrist = tg[f"g_{side}_hand"], tg[f"p_{side}_wrist"]
         if r_arm != 1.0 or r_sp != 1.0:
-            ensure(ua)
             ua_act = p_h_act + (P[:, ua] - p_h) * r_sp
             p_wrist = P[:, ua] + (p_wrist - ua_act) / r_arm
         if cl is not None and cl in sk.chain(ua):
-            ensure(cl)
             _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_c, sgn)
             for j in _chain_between(sk, cl, ua):
                 fk_from(j)          # the clavicle moved: refresh down to the shoulder
-        ensure(ua)
-        _solve_limb(sk, ua, fa, hd, p_wrist, g_hand, grot_T, gpos_T, G, P, set_global, ensure,
-                    bend_motion=np.array([0.0, 0.0, 1.0]), kind="arm", D_body=D_c,
-                    twist_share=opts.forearm_twist, soft=opts.soft_reach_m, reach=reach, name=f"{side}_arm",
-                    normal_end=tg[f"n_{side}_arm"], swivel=opts.elbow_swivel)
-        # leg
-        ul, ll, ft = roles[f"{side}_upper_leg"], roles[f"{side}_lower_leg"], roles[f"{side}_foot"]
-        ensure(ul)
-        _solve_limb(sk, ul, ll, ft, tg[f"p_{side}_ankle"], tg[f"g_{side}_foot"], grot_T, gpos_T, G, P,
-                    set_global, ensure, bend_motion=np.array([0.0, 0.0, -1.0]), kind="leg", D_body=D_h,
-                    twist_share=0.0, soft=opts.soft_reach_m, reach=reach, name=f"{side}_leg",
-                    normal_end=tg[f"n_{side}_leg"])
+        limbs.append(dict(a=ua, b=fa, c=hd, target=p_wrist, g_end=g_hand, kind="arm", D_body=D_c,
+                          twist_share=opts.forearm_twist, normal_end=tg[f"n_{side}_arm"],
+                          swivel=opts.elbow_swivel, name=f"{side}_arm"))
+    for side in ("left", "right"):
+        limbs.append(dict(a=roles[f"{side}_upper_leg"], b=roles[f"{side}_lower_leg"], c=roles[f"{side}_foot"],
+                          target=tg[f"p_{side}_ankle"], g_end=tg[f"g_{side}_foot"], kind="leg", D_body=D_h,
+                          twist_share=0.0, normal_end=tg[f"n_{side}_leg"], swivel="normal",
+                          name=f"{side}_leg"))
+    reach: dict = {}
+    _solve_limbs(sk, limbs, grot_T, gpos_T, kin, opts.soft_reach_m, reach)
     for k, v in reach.items():
         irep[f"{k}_unreach"] = v
-    loc, trans = kin.arrays(um)
-    return loc, trans, irep
+    kin.write_into(loc, trans, um)
+    return irep
 
 
 class _Lazy:
@@ -625,6 +623,35 @@ class _Kin:
         self._drop(j)
         self.Gc[j] = g
 
+    def set_globals(self, joints, g):
+        """set_global of several joints at once, g (n, F, 4); no joint may
+        lie in another's subtree or be its parent."""
+        par = [self.sk.parents[j] for j in joints]
+        if min(par) < 0:
+            for j, gj in zip(joints, g):
+                self.set_global(j, gj)
+            return
+        loc = Q.inv_mul(np.stack([self.glob(p) for p in par]), g)
+        for i, j in enumerate(joints):
+            self.L[j] = loc[i]
+            self._drop(j)
+            self.Gc[j] = g[i]
+
+    def set_chain(self, chain, g):
+        """set_global of a chain of joints at once (each the parent of the
+        next, the first's parent unchanged), g (n, F, 4)."""
+        p = self.sk.parents[chain[0]]
+        if p < 0:
+            for j, gj in zip(chain, g):
+                self.set_global(j, gj)
+            return
+        prev = np.concatenate([self.glob(p)[None], g[:-1]])
+        loc = Q.inv_mul(prev, g)
+        self._drop(chain[0])
+        for i, j in enumerate(chain):
+            self.L[j] = loc[i]
+            self.Gc[j] = g[i]
+
     def set_trans(self, j, t_m):
         self.T[j] = t_m
         self._drop(j, rotations=False)
@@ -632,57 +659,49 @@ class _Kin:
     def refresh(self, j):
         self._drop(j)
 
-    def ensure(self, j):
-        pass
-
-    def arrays(self, um):
-        J = self.sk.n
-        loc = np.empty((self.F, J, 4))
-        trans = np.empty((self.F, J, 3))
-        for j in range(J):
-            loc[:, j] = self.local(j)
-            trans[:, j] = self.trans_m(j) / um
-        return loc, trans
+    def write_into(self, loc, trans, um):
+        """The locals and translations set in this block into loc (F, J, 4)
+        and trans (F, J, 3, in units of um metres); the others are left."""
+        for j, q in self.L.items():
+            loc[:, j] = q
+        for j, t in self.T.items():
+            trans[:, j] = t / um
 
 
-def _bend_chain(sk, top, bottom, D_top, D_bottom, grot_T, gpos_T, set_global, G, P, target, irep, name):
+def _bend_chain(sk, top, bottom, D_top, D_bottom, grot_T, gpos_T, kin, target, irep, name):
     """Joints strictly below `top` down to `bottom` share the rotation from
     D_top to D_bottom by their height along the chain; then the chain swings
     so `bottom` reaches `target` (if given)."""
     chain = _chain_between(sk, top, bottom)
     if not chain:
         return
+    P = kin.P
     # cumulative length fractions of each joint's position along the chain
     pts = [gpos_T[top]] + [gpos_T[j] for j in chain]
     seg = np.linalg.norm(np.diff(np.array(pts), axis=0), axis=-1)
     total = max(seg.sum(), 1e-9)
     # the joint's rotation acts on the segment below it: weight by where that segment sits
     cum = np.cumsum(seg) / total  # at each chain joint's position
-    F = D_top.shape[0]
-    for i, j in enumerate(chain):
-        if j == bottom:
-            w = 1.0
-        else:
-            # rotation of joint j moves the segment from j to the next; centre of that segment
-            w = 0.5 * (cum[i] + cum[i + 1]) if i + 1 < len(cum) else 1.0
-        D = Q.slerp(D_top, D_bottom, np.full(F, w))
-        set_global(j, Q.mul(D, grot_T[j]))
+    w = np.array([1.0 if j == bottom or i + 1 >= len(cum) else 0.5 * (cum[i] + cum[i + 1])
+                  for i, j in enumerate(chain)])
+    # slerp(D_top, D_bottom, w) for all joints at once: D_top exp(w log(D_top^-1 D_bottom))
+    rv = Q.to_rotvec(Q.inv_mul(D_top, D_bottom))
+    D = Q.mul(D_top, Q.from_rotvec(w[:, None, None] * rv))
+    kin.set_chain(chain, Q.mul(D, grot_T[chain][:, None]))
     if target is None or len(chain) < 2:
         return
     # swing: rotate the joints above `bottom` about the first chain joint so bottom hits the target
     first = chain[0]
     cur = P[:, bottom] - P[:, first]
     want = target - P[:, first]
-    S = Q.between(cur, want)
-    ang = Q.angle(S)
+    rv = Q.to_rotvec(Q.between(cur, want))
+    ang = Q.norm(rv)
     lim = np.radians(25.0)
-    k = np.where(ang > lim, lim / np.maximum(ang, 1e-9), 1.0)
-    S = Q.slerp(np.broadcast_to(Q.IDENTITY, S.shape), S, k)
+    S = Q.from_rotvec(rv * np.where(ang > lim, lim / np.maximum(ang, 1e-9), 1.0)[:, None])
     irep[f"{name}_reach_swing_deg_mean"] = round(float(np.degrees(ang).mean()), 3)
-    g_bottom = G[:, bottom].copy()
-    for j in chain[:-1]:
-        set_global(j, Q.mul(S, G[:, j]))
-    set_global(bottom, g_bottom)
+    g = np.stack([kin.G[:, j] for j in chain])
+    g[:-1] = Q.mul(S, g[:-1])
+    kin.set_chain(chain, g)
 
 
 def _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_chest, sgn):
@@ -708,53 +727,82 @@ def _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_chest, sg
     set_global(cl, Q.mul(Dl, grot_T[cl]))
 
 
-def _solve_limb(sk, a, b, c, target, g_end, grot_T, gpos_T, G, P, set_global, ensure, *, bend_motion, kind,
-                D_body, twist_share, soft, reach, name, normal_end, swivel="normal"):
-    """Two-bone IK for joints a (base) - b (middle) - c (end) to put c at target."""
-    F = target.shape[0]
-    base = P[:, a]
-    L1 = float(np.linalg.norm(gpos_T[b] - gpos_T[a]))
-    L2 = float(np.linalg.norm(gpos_T[c] - gpos_T[b]))
-    dir1_T = _unit(gpos_T[b] - gpos_T[a])
-    dir2_T = _unit(gpos_T[c] - gpos_T[b])
-    hinge_T = _unit(np.cross(dir1_T, bend_motion))
-    D_end = Q.mul(g_end, Q.conj(grot_T[c]))
+BEND_MOTION = {"arm": (0.0, 0.0, 1.0), "leg": (0.0, 0.0, -1.0)}   # T-pose: elbows bend forward, knees backward
+POLE = {"arm": (0.0, -1.0, -0.3), "leg": (0.0, 0.0, 1.0)}         # body-relative: elbows down and back, knees forward
+
+
+def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach):
+    """Two-bone IK of several limbs at once, stacked on a leading axis.
+
+    Each limb is a dict: joints a (base), b (middle), c (end), target (F, 3)
+    for c, g_end (F, 4) the end's global rotation from its sensor, kind
+    ("arm" / "leg"), D_body (F, 4) the trunk rotation its pole follows,
+    twist_share (of the end's twist given to the lower bone), normal_end
+    (F, 3) the paper's normal vector, swivel ("wrist": the most probable
+    wrist, else the normal vector), name (for reach)."""
+    G, P = kin.G, kin.P
+    A = [l["a"] for l in limbs]
+    B = [l["b"] for l in limbs]
+    C = [l["c"] for l in limbs]
+    kinds = [l["kind"] for l in limbs]
+    base = np.stack([P[:, a] for a in A])                          # (n, F, 3)
+    target = np.stack([l["target"] for l in limbs])
+    L1 = np.linalg.norm(gpos_T[B] - gpos_T[A], axis=-1)[:, None]   # (n, 1)
+    L2 = np.linalg.norm(gpos_T[C] - gpos_T[B], axis=-1)[:, None]
+    dir1_T = _unit(gpos_T[B] - gpos_T[A])                          # (n, 3)
+    dir2_T = _unit(gpos_T[C] - gpos_T[B])
+    hinge_T = _unit(np.cross(dir1_T, np.array([BEND_MOTION[k] for k in kinds])))
+    D_end = Q.mul(np.stack([l["g_end"] for l in limbs]), Q.conj(grot_T[C])[:, None])
     u = _unit(target - base)
     # the limb bends in the plane whose normal is the end sensor's hinge axis (made in _sensor_targets)
-    n = normal_end
-    bend_n = np.cross(u, n)
-    if kind == "arm" and swivel == "wrist":
-        bend_n = _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft)
-    w = np.clip(Q.norm(bend_n) / 0.4, 0.0, 1.0)[:, None]
-    if kind == "arm":
-        pole = Q.rotate(D_body, np.broadcast_to(np.array([0.0, -1.0, -0.3]), (F, 3)))   # elbows down and back
-    else:
-        pole = Q.rotate(D_body, np.broadcast_to(np.array([0.0, 0.0, 1.0]), (F, 3)))     # knees forward
+    bend_n = Q.cross(u, np.stack([l["normal_end"] for l in limbs]))
+    sw = [i for i, l in enumerate(limbs) if l["kind"] == "arm" and l["swivel"] == "wrist"]
+    if sw:
+        bend_n[sw] = _swivel_by_wrist(base[sw], target[sw], L1[sw], L2[sw], D_end[sw], dir1_T[sw], dir2_T[sw],
+                                      hinge_T[sw], soft)
+    w = np.clip(Q.norm(bend_n) / 0.4, 0.0, 1.0)[..., None]
+    pole = Q.rotate(np.stack([l["D_body"] for l in limbs]),
+                    np.broadcast_to(np.array([POLE[k] for k in kinds])[:, None], base.shape))
     pole = pole - Q.dot(pole, u)[..., None] * u
     bend = w * _unit(bend_n) + (1 - w) * _unit(pole)
     mid, end, psi, ratio, normal = ik.two_bone(base, target, L1, L2, bend, soft=soft, min_angle=np.radians(25))
-    reach[name] = float(np.mean(ratio > 1.0))
-    D1, D2 = ik.limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T, normal)
-    if twist_share:
-        W = Q.mul(Q.conj(D2), D_end)
-        _, tw = Q.swing_twist(W, dir2_T)
-        tw = Q.slerp(np.broadcast_to(Q.IDENTITY, tw.shape), tw, np.full(F, twist_share))
-        D2 = Q.mul(D2, tw)
-    # joints between a and b / b and c (twist bones) follow their parents
-    set_global(a, Q.mul(D1, grot_T[a]))
-    for j in _chain_between(sk, a, b):
-        set_global(j, Q.mul(D1 if j != b else D2, grot_T[j]))
-    limit = np.radians(WRIST_LIMIT_DEG if kind == "arm" else ANKLE_LIMIT_DEG)
-    if c in sk.chain(c) and b in sk.chain(c):
-        for j in _chain_between(sk, b, c)[:-1]:
-            set_global(j, Q.mul(D2, grot_T[j]))
-        # wrist / ankle in human range: the end's rotation relative to the bone above, from the T-pose
-        rel = Q.mul(Q.conj(D2), D_end)
-        set_global(c, Q.mul(Q.mul(D2, _clamp_angle(rel, limit)), grot_T[c]))
+    unreach = np.mean(ratio > 1.0, axis=-1)
+    for i, l in enumerate(limbs):
+        reach[l["name"]] = float(unreach[i])
+    D1 = ik.frame_rotation(dir1_T[:, None], hinge_T[:, None], mid - base, normal)
+    D2 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], end - mid, normal)
+    tw = [i for i, l in enumerate(limbs) if l["twist_share"]]
+    if tw:
+        # the lower bone takes a share of the end's twist about it (forearm pronation)
+        W = Q.mul(Q.conj(D2[tw]), D_end[tw])
+        _, twist = Q.swing_twist(W, dir2_T[tw][:, None])
+        share = np.array([limbs[i]["twist_share"] for i in tw])[:, None]
+        twist = Q.slerp(np.broadcast_to(Q.IDENTITY, twist.shape), twist, np.broadcast_to(share, twist.shape[:-1]))
+        D2[tw] = Q.mul(D2[tw], twist)
+    # the globals: the base, joints between base and middle (twist bones) follow it, the middle, then the end
+    kin.set_globals(A, Q.mul(D1, grot_T[A][:, None]))
+    for i in range(len(limbs)):
+        for j in _chain_between(sk, A[i], B[i])[:-1]:
+            kin.set_global(j, Q.mul(D1[i], grot_T[j]))
+    kin.set_globals(B, Q.mul(D2, grot_T[B][:, None]))
+    limit = np.radians(np.array([WRIST_LIMIT_DEG if k == "arm" else ANKLE_LIMIT_DEG for k in kinds]))[:, None]
+    # wrist / ankle in human range: the end's rotation relative to the bone above, from the T-pose
+    rel = _clamp_angle(Q.mul(Q.conj(D2), D_end), limit)
+    g_c = Q.mul(Q.mul(D2, rel), grot_T[C][:, None])
+    under = [b in sk.chain(c) for b, c in zip(B, C)]
+    for i in range(len(limbs)):
+        if under[i]:
+            for j in _chain_between(sk, B[i], C[i])[:-1]:
+                kin.set_global(j, Q.mul(D2[i], grot_T[j]))
+    if all(under):
+        kin.set_globals(C, g_c)
     else:
-        # the end is not under the middle joint (a game rig's IK-style foot): set it directly
-        ensure(sk.parents[c])
-        set_global(c, Q.mul(D_end, grot_T[c]))
+        for i in range(len(limbs)):
+            if under[i]:
+                kin.set_global(C[i], g_c[i])
+            else:
+                # the end is not under the middle joint (a game rig's IK-style foot): set it directly
+                kin.set_global(C[i], Q.mul(D_end[i], grot_T[C[i]]))
 
 
 WRIST_LIMIT_DEG = 85.0    # the hand from the forearm (flexion/extension reach ~80 deg)
@@ -764,14 +812,15 @@ FLOOR_TOLERANCE_M = 0.005  # a foot may touch 5 mm into the floor (the noise of 
 
 
 def _clamp_angle(q: np.ndarray, limit: float) -> np.ndarray:
-    """Rotations (F, 4) with their angle limited to `limit` radians (same axis)."""
+    """Rotations (..., F, 4) with their angle limited to `limit` radians (same
+    axis); limit broadcasts against (..., F)."""
     ang = Q.angle(q)
     over = ang > limit
     if not np.any(over):
         return q
     rv = Q.to_rotvec(q)
     k = np.where(over, limit / np.maximum(ang, 1e-12), 1.0)
-    return np.where(over[:, None], Q.from_rotvec(rv * k[:, None]), q)
+    return np.where(over[..., None], Q.from_rotvec(rv * k[..., None]), q)
 
 
 def _keep_above_floor(character, side, g_foot, p_ankle, gpos_T, grot_T):
@@ -814,41 +863,46 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
     and about the third axis (flexion), each weighed by its human range
     (WRIST_SIGMA_DEG). Swiveling turns the whole limb rigidly about u, so
     W(phi) = conj(D2_0) R_u(-phi) D_end = R_u'(-phi) W_0 with u' = conj(D2_0) u:
-    one solve at phi = 0, then a cheap product per candidate; the best of K
-    is refined by a parabola. Returns a bend direction (F, 3) for two_bone."""
-    F = base.shape[0]
+    one solve at phi = 0, then the cost of every candidate in closed form;
+    the best of K is refined by a parabola.
+    Arrays are stacked limbs: base, target (n, F, 3), D_end (n, F, 4), L1, L2
+    (n, 1), dir1_T, dir2_T, hinge_T (n, 3). Returns bend directions (n, F, 3)
+    for two_bone."""
     u = _unit(target - base)
     a = Q.cross(u, np.array([0.0, 0.0, 1.0]))
-    a = np.where(Q.norm(a)[:, None] < 1e-6, Q.cross(u, np.array([1.0, 0.0, 0.0])), a)
+    a = np.where(Q.norm(a)[..., None] < 1e-6, Q.cross(u, np.array([1.0, 0.0, 0.0])), a)
     a = _unit(a)
     b = Q.cross(u, a)
     mid, end, _, _, nrm = ik.two_bone(base, target, L1, L2, a, soft=soft, min_angle=np.radians(25))
-    _, D2_0 = ik.limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T, nrm)
+    D2_0 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], end - mid, nrm)
     W0 = Q.mul(Q.conj(D2_0), D_end)
     up = Q.rotate(Q.conj(D2_0), u)
-    axes = np.stack([dir2_T, hinge_T, _unit(np.cross(dir2_T, hinge_T))])
+    # W(phi) = c W0 + s P with c, s = cos, sin(-phi/2) and P = (0, up) W0: every
+    # quantity the cost needs is a quadratic form in (c, s), made once here
+    P = Q.mul(np.concatenate([np.zeros(up.shape[:-1] + (1,)), up], axis=-1), W0)
+    axes = np.stack([dir2_T, hinge_T, _unit(np.cross(dir2_T, hinge_T))], axis=-2)   # (n, 3, 3), rows
     inv_sig2 = 1.0 / np.radians(np.array(WRIST_SIGMA_DEG)) ** 2
+    v0, v1 = W0[..., 1:], P[..., 1:]
+    A0, A1 = v0 @ np.swapaxes(axes, -1, -2), v1 @ np.swapaxes(axes, -1, -2)
+    qa, qb, qg = (A0 * A0) @ inv_sig2, (A0 * A1) @ inv_sig2, (A1 * A1) @ inv_sig2
+    na, nb, ng = Q.dot(v0, v0), Q.dot(v0, v1), Q.dot(v1, v1)
     phis = np.linspace(0, 2 * np.pi, K, endpoint=False)
-    costs = np.empty((K, F))
-    r = np.empty((F, 4))
-    for i, ph in enumerate(phis):
-        c, sn = np.cos(-ph / 2), np.sin(-ph / 2)
-        r[:, 0] = c
-        r[:, 1:] = up * sn
-        w = Q.mul(r, W0)
-        # the log map from the vector part: angle/2 = arcsin(|v|) with w >= 0
-        v = w[:, 1:] * np.sign(w[:, :1] + 1e-12)
-        sv = np.minimum(Q.norm(v), 1.0)
-        k_ = np.where(sv > 1e-9, 2.0 * np.arcsin(sv) / np.maximum(sv, 1e-9), 2.0)
-        comp = (v * k_[:, None]) @ axes.T
-        costs[i] = (comp * comp) @ inv_sig2
-    k = np.argmin(costs, axis=0)
-    fi = np.arange(F)
-    c0, cm, cp = costs[k, fi], costs[(k - 1) % K, fi], costs[(k + 1) % K, fi]
+    ex = (slice(None),) + (None,) * qa.ndim
+    c = np.cos(-phis / 2)[ex]
+    sn = np.sin(-phis / 2)[ex]
+    cc, cs, ss = c * c, 2.0 * c * sn, sn * sn
+    # the log map from the vector part: angle = 2 arcsin(|v|) (the sign of w does not matter here)
+    sv = np.sqrt(np.clip(cc * na + cs * nb + ss * ng, 0.0, 1.0))
+    k_ = np.where(sv > 1e-9, 2.0 * np.arcsin(sv) / np.maximum(sv, 1e-9), 2.0)
+    costs = k_ * k_ * (cc * qa + cs * qb + ss * qg)                     # (K, n, F)
+    k = np.argmin(costs, axis=0)[None]
+    c0 = np.take_along_axis(costs, k, 0)[0]
+    cm = np.take_along_axis(costs, (k - 1) % K, 0)[0]
+    cp = np.take_along_axis(costs, (k + 1) % K, 0)[0]
     den = cm - 2 * c0 + cp
     off = np.where(den > 1e-12, 0.5 * (cm - cp) / np.where(den > 1e-12, den, 1.0), 0.0)
-    ph = phis[k] + np.clip(off, -0.5, 0.5) * (2 * np.pi / K)
-    return np.cos(ph)[:, None] * a + np.sin(ph)[:, None] * b
+    ph = phis[k[0]] + np.clip(off, -0.5, 0.5) * (2 * np.pi / K)
+    return np.cos(ph)[..., None] * a + np.sin(ph)[..., None] * b
 
 
 def _foot_lock(p_ankle, rate_hz):
