@@ -118,7 +118,8 @@ def run_batch(jobs: list[BatchJob], workers: int = 1, scheduler: str | None = No
             if on_done:
                 on_done(results[i])
         return results  # type: ignore[return-value]
-    with ProcessPoolExecutor(max_workers=workers) as ex:
+    from .parallel import disable
+    with ProcessPoolExecutor(max_workers=workers, initializer=disable) as ex:
         futs = {ex.submit(run_one, j): i for i, j in enumerate(jobs)}
         for f in as_completed(futs):
             r = f.result()

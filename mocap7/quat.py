@@ -110,12 +110,28 @@ def mul_inv(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return mul(a, conj(b))
 
 
+def _cross_matrix(c: np.ndarray) -> np.ndarray:
+    """K (..., 3, 3) with u x c == u @ K, for vectors c (..., 3)."""
+    x, y, z = c[..., 0], c[..., 1], c[..., 2]
+    o = np.zeros_like(x)
+    return np.stack([np.stack([o, -z, y], -1), np.stack([z, o, -x], -1), np.stack([-y, x, o], -1)], -2)
+
+
 def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate vectors v (..., 3) by unit quaternions q (..., 4)."""
     if q.ndim == 1 and v.ndim > 1:
         return v @ to_matrix(q).T
     if _one_per_row(v, q):
         return v @ np.swapaxes(to_matrix(q[..., 0, :]), -1, -2)
+    if v.ndim == 1 and q.ndim > 1 or _one_per_row(q, v):
+        # one vector c for many rotations: u x c is the matrix product u @ K(c)
+        c = v if v.ndim == 1 else v[..., 0, :]
+        u = q[..., 1:]
+        t = u @ (2.0 * _cross_matrix(c))
+        out = cross(u, t)
+        out += c if v.ndim == 1 else v
+        out += q[..., :1] * t
+        return out
     w = q[..., :1]
     u = q[..., 1:]
     t = cross(u, v)

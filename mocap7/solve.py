@@ -39,6 +39,7 @@ import numpy as np
 from . import calibrate as C
 from . import clean as CL
 from . import ik
+from . import parallel
 from . import quat as Q
 from .errors import CalibrationError, CharacterError, DataError, UsageError
 from .skeleton import Motion
@@ -61,6 +62,7 @@ class SolveOptions:
     forearm_twist: float = 0.6         # share of the hand's twist the forearm takes
     soft_reach_m: float = 0.004
     max_fill_s: float = 0.5
+    workers: int = 0                   # IK processes; 0: as many as the take is worth (parallel.default_workers)
 
 
 @dataclass
@@ -369,32 +371,41 @@ IK_BLOCK = 4096   # frames per block: the arrays of a block stay in the CPU cach
 
 
 def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOptions, chest_ok=True,
-             block: int = IK_BLOCK, progress=None):
+             block: int | None = None, progress=None):
     """All frames at once. wpos (F,S,3) m world, wquat (F,S,4).
     Returns local rotations (F,J,4), local translations (F,J,3) in character units, report.
 
     The sensor targets (and the foot lock, which looks along time) are made
     for the whole take; the IK itself is frame-independent and runs on
     blocks of `block` frames so its arrays stay in cache (a loop over a few
-    dozen blocks, not over frames)."""
+    dozen blocks, not over frames), shared among opts.workers processes
+    (mocap7.parallel) on a long take."""
     sk = character.skeleton
     F = wpos.shape[0]
+    block = block or IK_BLOCK
     irep: dict = {}
     tg = _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep)
-    # joints the IK leaves alone keep their T-pose rotation and offset: filled once here
-    loc = np.empty((F, sk.n, 4))
-    loc[:] = np.asarray(character.tpose, dtype=float)
-    trans = np.empty((F, sk.n, 3))
-    trans[:] = sk.offsets
-    acc: dict = {}
-    for a in range(0, F, block):
-        b = min(F, a + block)
+    workers = opts.workers if opts.workers and opts.workers > 0 else parallel.default_workers(F)
+    alloc = parallel.shared_empty if workers > 1 else np.empty
+    loc = alloc((F, sk.n, 4))
+    trans = alloc((F, sk.n, 3))
+    tpose = np.asarray(character.tpose, dtype=float)
+
+    def run(ab):
+        a, b = ab
+        # joints the IK leaves alone keep their T-pose rotation and offset
+        loc[a:b] = tpose
+        trans[a:b] = sk.offsets
         sub = {k: (v[a:b] if isinstance(v, np.ndarray) else v) for k, v in tg.items()}
-        brep = _ik_block(character, cal, sub, opts, chest_ok, loc[a:b], trans[a:b])
+        return _ik_block(character, cal, sub, opts, chest_ok, loc[a:b], trans[a:b])
+
+    blocks = [(a, min(F, a + block)) for a in range(0, F, block)]
+    reps = parallel.run_blocks(run, blocks, workers, progress)
+    acc: dict = {}
+    for (a, b), brep in zip(blocks, reps):
         for k, v in brep.items():
             acc[k] = acc.get(k, 0.0) + v * (b - a)
-        if progress is not None:
-            progress(b / F)
+    irep["ik_workers"] = min(workers, len(blocks))
     for k, v in acc.items():
         if k.endswith("_unreach"):
             irep.setdefault("unreachable_fraction", {})[k[:-8]] = round(v / F, 4)
@@ -416,11 +427,14 @@ def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep) 
     roles = character.roles
     _, gpos_T = _tpose_m(character)
 
+    # every sensor's bone at once: rotation g = sensor * mount^-1, position = sensor - g mount offset
+    S = len(sites)
+    g_all = Q.mul(np.swapaxes(wquat, 0, 1), Q.conj(np.asarray(cal.mount_rot, dtype=float))[:, None])   # (S, F, 4)
+    p_all = np.swapaxes(wpos, 0, 1) - Q.rotate(g_all, np.asarray(cal.mount_off, dtype=float)[:, None])
+
     def bone_from(site):
         k = sites.index(site)
-        g = Q.mul(wquat[:, k], Q.conj(cal.mount_rot[k]))
-        p = wpos[:, k] - Q.rotate(g, np.broadcast_to(cal.mount_off[k], (F, 3)))
-        return g, p
+        return g_all[k], p_all[k]
 
     r_leg = cal.ratios.get("leg", 1.0)
     r_sp = cal.ratios.get("spine", 1.0)
@@ -438,13 +452,15 @@ def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep) 
         tg[f"g_{side}_hand"], tg[f"p_{side}_wrist"] = bone_from(f"{side}_hand")
         # the paper's normal vector: the hinge axis carried by the hand (foot) from the T-pose
         for limb, end_site, end_role in (("arm", f"{side}_hand", f"{side}_hand"), ("leg", f"{side}_foot", f"{side}_foot")):
+            if limb == "arm" and opts.elbow_swivel == "wrist":
+                continue        # the elbow's swivel comes from the most probable wrist instead
             _, _, hinge_T = _limb_axes(character, side, limb, gpos_T)
             g_end = tg[f"g_{side}_hand"] if limb == "arm" else bone_from(end_site)[0]
-            n = Q.rotate(Q.mul(g_end, Q.conj(grot_T[roles[end_role]])), np.broadcast_to(hinge_T, (F, 3)))
+            n = Q.rotate(Q.mul(g_end, Q.conj(grot_T[roles[end_role]])), hinge_T)
             if limb == "leg" and opts.knee_foot_share < 1.0:
                 # the knee points between the foot and the pelvis: the shank turns with the
                 # foot, the thigh with the hips (tibial and hip rotation share the turn)
-                nh = Q.rotate(Q.mul(tg["g_h"], Q.conj(grot_T[roles["hips"]])), np.broadcast_to(hinge_T, (F, 3)))
+                nh = Q.rotate(Q.mul(tg["g_h"], Q.conj(grot_T[roles["hips"]])), hinge_T)
                 n = opts.knee_foot_share * _unit(n) + (1.0 - opts.knee_foot_share) * nh
             tg[f"n_{side}_{limb}"] = _unit(n)
         g_foot, p_ankle = bone_from(f"{side}_foot")
@@ -524,7 +540,7 @@ def _ik_block(character, cal, tg, opts, chest_ok, loc, trans):
             for j in _chain_between(sk, cl, ua):
                 fk_from(j)          # the clavicle moved: refresh down to the shoulder
         limbs.append(dict(a=ua, b=fa, c=hd, target=p_wrist, g_end=g_hand, kind="arm", D_body=D_c,
-                          twist_share=opts.forearm_twist, normal_end=tg[f"n_{side}_arm"],
+                          twist_share=opts.forearm_twist, normal_end=tg.get(f"n_{side}_arm"),
                           swivel=opts.elbow_swivel, name=f"{side}_arm"))
     for side in ("left", "right"):
         limbs.append(dict(a=roles[f"{side}_upper_leg"], b=roles[f"{side}_lower_leg"], c=roles[f"{side}_foot"],
@@ -755,14 +771,17 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach):
     D_end = Q.mul(np.stack([l["g_end"] for l in limbs]), Q.conj(grot_T[C])[:, None])
     u = _unit(target - base)
     # the limb bends in the plane whose normal is the end sensor's hinge axis (made in _sensor_targets)
-    bend_n = Q.cross(u, np.stack([l["normal_end"] for l in limbs]))
     sw = [i for i, l in enumerate(limbs) if l["kind"] == "arm" and l["swivel"] == "wrist"]
+    nv = [i for i in range(len(limbs)) if i not in sw]
+    bend_n = np.empty_like(u)
+    if nv:
+        bend_n[nv] = Q.cross(u[nv], np.stack([limbs[i]["normal_end"] for i in nv]))
     if sw:
         bend_n[sw] = _swivel_by_wrist(base[sw], target[sw], L1[sw], L2[sw], D_end[sw], dir1_T[sw], dir2_T[sw],
                                       hinge_T[sw], soft)
     w = np.clip(Q.norm(bend_n) / 0.4, 0.0, 1.0)[..., None]
     pole = Q.rotate(np.stack([l["D_body"] for l in limbs]),
-                    np.broadcast_to(np.array([POLE[k] for k in kinds])[:, None], base.shape))
+                    np.array([POLE[k] for k in kinds])[:, None])
     pole = pole - Q.dot(pole, u)[..., None] * u
     bend = w * _unit(bend_n) + (1 - w) * _unit(pole)
     mid, end, psi, ratio, normal = ik.two_bone(base, target, L1, L2, bend, soft=soft, min_angle=np.radians(25))
@@ -774,10 +793,14 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach):
     tw = [i for i, l in enumerate(limbs) if l["twist_share"]]
     if tw:
         # the lower bone takes a share of the end's twist about it (forearm pronation)
+        # (the twist of W about the bone has half angle atan2(v . axis, w), taken the short way;
+        # its share is the same turn scaled)
         W = Q.mul(Q.conj(D2[tw]), D_end[tw])
-        _, twist = Q.swing_twist(W, dir2_T[tw][:, None])
-        share = np.array([limbs[i]["twist_share"] for i in tw])[:, None]
-        twist = Q.slerp(np.broadcast_to(Q.IDENTITY, twist.shape), twist, np.broadcast_to(share, twist.shape[:-1]))
+        ax = dir2_T[tw][:, None]
+        t, w0 = Q.dot(W[..., 1:], ax), W[..., 0]
+        half = np.where(np.hypot(t, w0) > 1e-9, np.arctan2(t * np.sign(w0 + 1e-300), np.abs(w0)), 0.0)
+        half = half * np.array([limbs[i]["twist_share"] for i in tw])[:, None]
+        twist = np.concatenate([np.cos(half)[..., None], np.sin(half)[..., None] * ax], axis=-1)
         D2[tw] = Q.mul(D2[tw], twist)
     # the globals: the base, joints between base and middle (twist bones) follow it, the middle, then the end
     kin.set_globals(A, Q.mul(D1, grot_T[A][:, None]))
@@ -842,7 +865,7 @@ def _keep_above_floor(character, side, g_foot, p_ankle, gpos_T, grot_T):
         if toe in sk.end_sites:
             pts.append(gpos_T[toe] - gpos_T[foot] + Q.rotate(grot_T[toe], sk.end_sites[toe] * sk.units_m))
     D = Q.mul(g_foot, Q.conj(grot_T[foot]))
-    low = np.min([p_ankle[:, 1] + Q.rotate(D, np.broadcast_to(v, p_ankle.shape))[:, 1] for v in pts], axis=0)
+    low = np.min([p_ankle[:, 1] + Q.rotate(D, v)[:, 1] for v in pts], axis=0)
     # the world floor is at 0 (the character's floor was moved there by the calibration)
     lift = np.maximum(-low - FLOOR_TOLERANCE_M, 0.0)
     out = p_ankle.copy()

@@ -1,0 +1,71 @@
+"""Blocks of frames over forked processes (mocap7.parallel) and the IK that uses them."""
+import numpy as np
+import pytest
+
+from mocap7 import m7log, parallel
+from mocap7.character import default_character
+from mocap7.solve import SolveOptions, solve_streams
+
+from conftest import FIXTURES
+
+
+def test_children_write_into_shared_arrays_seen_by_the_parent():
+    out = parallel.shared_empty((10, 3))
+    out[:] = -1.0
+
+    def fn(i):
+        out[i] = i
+        return i * i
+
+    res = parallel.run_blocks(fn, list(range(10)), workers=2)
+    assert res == [i * i for i in range(10)]               # results in block order, whoever ran them
+    np.testing.assert_array_equal(out[:, 0], np.arange(10.0))
+
+
+def test_a_failing_block_in_a_child_is_an_error_not_a_hang():
+    def fn(i):
+        if i == 1:                                          # block 1 runs in the child (interleaved shares)
+            raise ValueError("bad block 1")
+        return i
+
+    with pytest.raises(parallel.WorkerError, match="bad block 1"):
+        parallel.run_blocks(fn, [0, 1, 2, 3], workers=2)
+
+
+def test_a_failing_block_here_still_reaps_the_children():
+    def fn(i):
+        if i == 0:
+            raise KeyError("here")
+        return i
+
+    with pytest.raises(KeyError):
+        parallel.run_blocks(fn, [0, 1, 2, 3], workers=2)
+
+
+def test_disabled_in_batch_workers_runs_here(monkeypatch):
+    monkeypatch.setattr(parallel, "_disabled", True)
+    assert not parallel.can_fork()
+    assert parallel.default_workers(10_000_000) == 1
+    seen = []
+    assert parallel.run_blocks(lambda b: seen.append(b) or b, [1, 2], workers=2) == [1, 2]
+    assert seen == [1, 2]                                   # ran in this process
+
+
+def test_short_takes_stay_in_one_process():
+    assert parallel.default_workers(1000) == 1
+
+
+def test_ik_over_two_processes_equals_one():
+    s = m7log.read_streams(str(FIXTURES / "walk_normal.m7"))
+    one = solve_streams(s, default_character(), SolveOptions(workers=1))
+    # blocks of 64 frames so both processes get several
+    import mocap7.solve as S
+    old = S.IK_BLOCK
+    try:
+        S.IK_BLOCK = 64
+        two = solve_streams(s, default_character(), SolveOptions(workers=2))
+    finally:
+        S.IK_BLOCK = old
+    assert two.report["ik"]["ik_workers"] == 2
+    np.testing.assert_allclose(two.motion.rotations, one.motion.rotations, atol=1e-12)
+    np.testing.assert_allclose(two.motion.translations, one.motion.translations, atol=1e-12)
