@@ -101,7 +101,7 @@ class Calibration:
     notes: list = field(default_factory=list)
 
     def to_world(self, pos_tx: np.ndarray, quat_tx: np.ndarray):
-        return Q.rotate(self.R_wt, pos_tx) + self.t_wt, Q.mul(np.broadcast_to(self.R_wt, quat_tx.shape), quat_tx)
+        return Q.rotate(self.R_wt, pos_tx) + self.t_wt, Q.mul(self.R_wt, quat_tx)
 
     def as_dict(self) -> dict:
         return {
@@ -135,6 +135,21 @@ def parse_window(spec: str, rate_hz: float, frames: int) -> tuple[int, int]:
     return fa, min(fb, frames)
 
 
+def _moving_mean(x: np.ndarray, n: int) -> np.ndarray:
+    """Centred mean over n samples along axis 0, the ends repeated (as
+    scipy.ndimage.uniform_filter1d with mode "nearest")."""
+    left = n // 2
+    xp = np.concatenate([np.repeat(x[:1], left, axis=0), x, np.repeat(x[-1:], n - 1 - left, axis=0)])
+    c = np.concatenate([np.zeros_like(x[:1]), np.cumsum(xp, axis=0)])
+    return (c[n:] - c[:-n]) / n
+
+
+def _runs(mask: np.ndarray, min_len: float) -> list:
+    """(start, end) of the runs of True in mask at least min_len long."""
+    edges = np.nonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))[0].reshape(-1, 2)
+    return [(int(a), int(b)) for a, b in edges if b - a >= min_len]
+
+
 def find_tpose(pos: np.ndarray, sites, rate_hz: float, min_s: float = 0.6, near: int | None = None) -> tuple[int, int] | None:
     """Auto-detect a T-pose hold: all sensors still, hands spread wide at
     about shoulder height, upright. pos: (F, S, 3) transmitter frame.
@@ -148,14 +163,6 @@ def find_tpose(pos: np.ndarray, sites, rate_hz: float, min_s: float = 0.6, near:
     feet = [sites.index("left_foot"), sites.index("right_foot")]
     span = np.linalg.norm(pos[:, lh] - pos[:, rh], axis=-1)
     height = np.linalg.norm(pos[:, head] - 0.5 * (pos[:, feet[0]] + pos[:, feet[1]]), axis=-1)
-    # still: every sensor's positions within a 0.5 s window scatter by < 2.5 cm
-    # (robust to the tracker's noise, which grows with range)
-    from scipy.ndimage import uniform_filter1d
-    n = max(3, int(round(0.5 * rate_hz)))
-    m1 = uniform_filter1d(pos, n, axis=0, mode="nearest")
-    m2 = uniform_filter1d(pos * pos, n, axis=0, mode="nearest")
-    sd = np.sqrt(np.maximum(np.sum(m2 - m1 * m1, axis=-1), 0.0))   # (F, S) metres
-    still = np.max(sd, axis=1) < 0.025
     # arms spread: span at least 80 % of the body height (a T-pose's span ~ height)
     spread = span > 0.8 * height
     # hands at the level of the chest line: hand-to-hand line roughly perpendicular to hip->head
@@ -163,9 +170,19 @@ def find_tpose(pos: np.ndarray, sites, rate_hz: float, min_s: float = 0.6, near:
     hv = pos[:, lh] - pos[:, rh]
     cosang = np.abs(np.sum(ax * hv, -1)) / np.maximum(np.linalg.norm(ax, axis=-1) * span, 1e-9)
     level = cosang < 0.3
-    ok = still & spread & level
-    wins = [(int(i[0]), int(i[1])) for i in np.nonzero(np.diff(np.concatenate([[0], ok.astype(int), [0]])))[0].reshape(-1, 2)]
-    wins = [w for w in wins if w[1] - w[0] >= min_s * rate_hz]
+    # still: every sensor's positions within a 0.5 s window scatter by < 2.5 cm
+    # (robust to the tracker's noise, which grows with range); only looked at where the
+    # arms are spread and level long enough, with the filter's context around it
+    n = max(3, int(round(0.5 * rate_hz)))
+    ok = np.zeros(F, dtype=bool)
+    for a, b in _runs(spread & level, min_s * rate_hz):
+        lo, hi = max(0, a - n), min(F, b + n)
+        seg = pos[lo:hi]
+        m1 = _moving_mean(seg, n)
+        m2 = _moving_mean(seg * seg, n)
+        sd = np.sqrt(np.maximum(np.sum(m2 - m1 * m1, axis=-1), 0.0))   # (frames, S) metres
+        ok[a:b] = np.max(sd[a - lo:b - lo], axis=1) < 0.025
+    wins = _runs(ok, min_s * rate_hz)
     if near is not None:
         # the hold that contains the marker, or the first one starting within 2 s after it
         for w in wins:
