@@ -414,56 +414,32 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
     return loc, trans, irep
 
 
+def _bones(cal, wpos, wquat, sites):
+    """The bones of the given sensor sites: rotation g = sensor * mount^-1 and
+    joint position = sensor - g mount offset. Returns {site: (g (F, 4), p (F, 3))}."""
+    all_sites = list(cal.sites)
+    ks = [all_sites.index(x) for x in sites]
+    g = Q.mul(np.swapaxes(wquat[:, ks], 0, 1), Q.conj(np.asarray(cal.mount_rot, dtype=float)[ks])[:, None])
+    p = np.swapaxes(wpos[:, ks], 0, 1) - Q.rotate(g, np.asarray(cal.mount_off, dtype=float)[ks][:, None])
+    return {x: (g[i], p[i]) for i, x in enumerate(sites)}
+
+
 def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep) -> dict:
-    """Bone rotations and joint targets from the sensors (whole take).
+    """The targets that look along time, for the whole take: the feet (foot
+    lock, kept above the floor). The rest is made per block (_block_targets).
 
     Retargeting (actor -> character): leg things scale about the floor origin
     by 1/r_leg (the root travels with the leg-length ratio), the trunk's
     targets relative to the hips by 1/r_spine; the hands relative to the
     shoulders by 1/r_arm (in the IK, where the shoulders are known). All
     ratios 1: the identity."""
-    F = wpos.shape[0]
-    sites = list(cal.sites)
-    roles = character.roles
-    _, gpos_T = _tpose_m(character)
-
-    # every sensor's bone at once: rotation g = sensor * mount^-1, position = sensor - g mount offset
-    S = len(sites)
-    g_all = Q.mul(np.swapaxes(wquat, 0, 1), Q.conj(np.asarray(cal.mount_rot, dtype=float))[:, None])   # (S, F, 4)
-    p_all = np.swapaxes(wpos, 0, 1) - Q.rotate(g_all, np.asarray(cal.mount_off, dtype=float)[:, None])
-
-    def bone_from(site):
-        k = sites.index(site)
-        return g_all[k], p_all[k]
-
+    grot_T, gpos_T = _tpose_m(character)
     r_leg = cal.ratios.get("leg", 1.0)
-    r_sp = cal.ratios.get("spine", 1.0)
     irep["ratios"] = dict(cal.ratios)
-    tg: dict = {}
-    tg["g_h"], tg["p_h_act"] = bone_from("hip")
-    tg["p_h"] = tg["p_h_act"] / r_leg
-    tg["g_head"], p = bone_from("head")
-    tg["p_head"] = tg["p_h"] + (p - tg["p_h_act"]) / r_sp
-    if chest_ok:
-        tg["g_c"], p = bone_from("chest")
-        tg["p_c"] = tg["p_h"] + (p - tg["p_h_act"]) / r_sp
-    grot_T, _ = _tpose_m(character)
+    tg: dict = {"wpos": wpos, "wquat": wquat}
+    feet = _bones(cal, wpos, wquat, ["left_foot", "right_foot"])
     for side in ("left", "right"):
-        tg[f"g_{side}_hand"], tg[f"p_{side}_wrist"] = bone_from(f"{side}_hand")
-        # the paper's normal vector: the hinge axis carried by the hand (foot) from the T-pose
-        for limb, end_site, end_role in (("arm", f"{side}_hand", f"{side}_hand"), ("leg", f"{side}_foot", f"{side}_foot")):
-            if limb == "arm" and opts.elbow_swivel == "wrist":
-                continue        # the elbow's swivel comes from the most probable wrist instead
-            _, _, hinge_T = _limb_axes(character, side, limb, gpos_T)
-            g_end = tg[f"g_{side}_hand"] if limb == "arm" else bone_from(end_site)[0]
-            n = Q.rotate(Q.mul(g_end, Q.conj(grot_T[roles[end_role]])), hinge_T)
-            if limb == "leg" and opts.knee_foot_share < 1.0:
-                # the knee points between the foot and the pelvis: the shank turns with the
-                # foot, the thigh with the hips (tibial and hip rotation share the turn)
-                nh = Q.rotate(Q.mul(tg["g_h"], Q.conj(grot_T[roles["hips"]])), hinge_T)
-                n = opts.knee_foot_share * _unit(n) + (1.0 - opts.knee_foot_share) * nh
-            tg[f"n_{side}_{limb}"] = _unit(n)
-        g_foot, p_ankle = bone_from(f"{side}_foot")
+        g_foot, p_ankle = feet[f"{side}_foot"]
         p_ankle = p_ankle / r_leg
         if opts.foot_lock:
             p_ankle, contact = _foot_lock(p_ankle, rate_hz)
@@ -475,6 +451,39 @@ def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep) 
     return tg
 
 
+def _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T) -> None:
+    """The frame-by-frame targets of one block into tg: hips, chest, head,
+    hands, and the paper's normal vectors (see _sensor_targets)."""
+    roles = character.roles
+    r_leg = cal.ratios.get("leg", 1.0)
+    r_sp = cal.ratios.get("spine", 1.0)
+    sites = ["hip", "head", "left_hand", "right_hand"] + (["chest"] if chest_ok else [])
+    bones = _bones(cal, tg["wpos"], tg["wquat"], sites)
+    tg["g_h"], tg["p_h_act"] = bones["hip"]
+    tg["p_h"] = tg["p_h_act"] / r_leg
+    tg["g_head"], p = bones["head"]
+    tg["p_head"] = tg["p_h"] + (p - tg["p_h_act"]) / r_sp
+    if chest_ok:
+        tg["g_c"], p = bones["chest"]
+        tg["p_c"] = tg["p_h"] + (p - tg["p_h_act"]) / r_sp
+    for side in ("left", "right"):
+        tg[f"g_{side}_hand"], tg[f"p_{side}_wrist"] = bones[f"{side}_hand"]
+        # the paper's normal vector: the hinge axis carried by the hand (foot) from the T-pose
+        for limb in ("arm", "leg"):
+            if limb == "arm" and opts.elbow_swivel == "wrist":
+                continue        # the elbow's swivel comes from the most probable wrist instead
+            end_role = f"{side}_hand" if limb == "arm" else f"{side}_foot"
+            _, _, hinge_T = _limb_axes(character, side, limb, gpos_T)
+            g_end = tg[f"g_{side}_hand"] if limb == "arm" else tg[f"g_{side}_foot"]
+            n = Q.rotate(Q.mul(g_end, Q.conj(grot_T[roles[end_role]])), hinge_T)
+            if limb == "leg" and opts.knee_foot_share < 1.0:
+                # the knee points between the foot and the pelvis: the shank turns with the
+                # foot, the thigh with the hips (tibial and hip rotation share the turn)
+                nh = Q.rotate(Q.mul(tg["g_h"], Q.conj(grot_T[roles["hips"]])), hinge_T)
+                n = opts.knee_foot_share * _unit(n) + (1.0 - opts.knee_foot_share) * nh
+            tg[f"n_{side}_{limb}"] = _unit(n)
+
+
 def _ik_block(character, cal, tg, opts, chest_ok, loc, trans):
     """The IK of one block of frames (see solve_ik): writes the joints it
     solves into loc (F, J, 4) and trans (F, J, 3, character units), which
@@ -482,10 +491,11 @@ def _ik_block(character, cal, tg, opts, chest_ok, loc, trans):
     sk = character.skeleton
     um = sk.units_m
     roles = character.roles
-    F = tg["g_h"].shape[0]
+    F = tg["wpos"].shape[0]
     grot_T, gpos_T = _tpose_m(character)
     tpose_local = np.asarray(character.tpose, dtype=float)
     irep: dict = {}
+    _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T)
     kin = _Kin(sk, tpose_local, F)
     G, P = kin.G, kin.P
     set_global, fk_from = kin.set_global, kin.refresh
