@@ -390,6 +390,7 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
     loc = alloc((F, sk.n, 4))
     trans = alloc((F, sk.n, 3))
     tpose = np.asarray(character.tpose, dtype=float)
+    tpose_m = _tpose_m(character)
 
     def run(ab):
         a, b = ab
@@ -397,7 +398,7 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
         loc[a:b] = tpose
         trans[a:b] = sk.offsets
         sub = {k: (v[a:b] if isinstance(v, np.ndarray) else v) for k, v in tg.items()}
-        return _ik_block(character, cal, sub, opts, chest_ok, loc[a:b], trans[a:b])
+        return _ik_block(character, cal, sub, opts, chest_ok, loc[a:b], trans[a:b], tpose_m)
 
     blocks = [(a, min(F, a + block)) for a in range(0, F, block)]
     reps = parallel.run_blocks(run, blocks, workers, progress)
@@ -484,7 +485,7 @@ def _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T) -> None:
             tg[f"n_{side}_{limb}"] = _unit(n)
 
 
-def _ik_block(character, cal, tg, opts, chest_ok, loc, trans):
+def _ik_block(character, cal, tg, opts, chest_ok, loc, trans, tpose_m=None):
     """The IK of one block of frames (see solve_ik): writes the joints it
     solves into loc (F, J, 4) and trans (F, J, 3, character units), which
     hold the T-pose elsewhere. Returns report values."""
@@ -492,7 +493,7 @@ def _ik_block(character, cal, tg, opts, chest_ok, loc, trans):
     um = sk.units_m
     roles = character.roles
     F = tg["wpos"].shape[0]
-    grot_T, gpos_T = _tpose_m(character)
+    grot_T, gpos_T = tpose_m or _tpose_m(character)
     tpose_local = np.asarray(character.tpose, dtype=float)
     irep: dict = {}
     _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T)
