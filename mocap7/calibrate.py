@@ -135,9 +135,9 @@ def parse_window(spec: str, rate_hz: float, frames: int) -> tuple[int, int]:
     return fa, min(fb, frames)
 
 
-def _moving_mean(x: np.ndarray, n: int) -> np.ndarray:
+def moving_mean(x: np.ndarray, n: int) -> np.ndarray:
     """Centred mean over n samples along axis 0, the ends repeated (as
-    scipy.ndimage.uniform_filter1d with mode "nearest")."""
+    scipy.ndimage.uniform_filter1d with mode "nearest"; odd n adds no lag)."""
     left = n // 2
     xp = np.concatenate([np.repeat(x[:1], left, axis=0), x, np.repeat(x[-1:], n - 1 - left, axis=0)])
     c = np.concatenate([np.zeros_like(x[:1]), np.cumsum(xp, axis=0)])
@@ -178,8 +178,8 @@ def find_tpose(pos: np.ndarray, sites, rate_hz: float, min_s: float = 0.6, near:
     for a, b in _runs(spread & level, min_s * rate_hz):
         lo, hi = max(0, a - n), min(F, b + n)
         seg = pos[lo:hi]
-        m1 = _moving_mean(seg, n)
-        m2 = _moving_mean(seg * seg, n)
+        m1 = moving_mean(seg, n)
+        m2 = moving_mean(seg * seg, n)
         sd = np.sqrt(np.maximum(np.sum(m2 - m1 * m1, axis=-1), 0.0))   # (frames, S) metres
         ok[a:b] = np.max(sd[a - lo:b - lo], axis=1) < 0.025
     wins = _runs(ok, min_s * rate_hz)

@@ -392,13 +392,20 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
     tpose = np.asarray(character.tpose, dtype=float)
     tpose_m = _tpose_m(character)
 
+    # the swivel's cost is smoothed along time: each block is solved with a margin of
+    # frames on both sides (the filter's reach), and only its own frames are kept
+    box = _swivel_box(rate_hz)
+    margin = 3 * (box // 2)
+
     def run(ab):
         a, b = ab
+        a0, b0 = max(0, a - margin), min(F, b + margin)
         # joints the IK leaves alone keep their T-pose rotation and offset
         loc[a:b] = tpose
         trans[a:b] = sk.offsets
-        sub = {k: (v[a:b] if isinstance(v, np.ndarray) else v) for k, v in tg.items()}
-        return _ik_block(character, cal, sub, opts, chest_ok, loc[a:b], trans[a:b], tpose_m)
+        sub = {k: (v[a0:b0] if isinstance(v, np.ndarray) else v) for k, v in tg.items()}
+        return _ik_block(character, cal, sub, opts, chest_ok, loc[a:b], trans[a:b], tpose_m,
+                         keep=slice(a - a0, b - a0), box=box)
 
     blocks = [(a, min(F, a + block)) for a in range(0, F, block)]
     reps = parallel.run_blocks(run, blocks, workers, progress)
@@ -485,10 +492,11 @@ def _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T) -> None:
             tg[f"n_{side}_{limb}"] = _unit(n)
 
 
-def _ik_block(character, cal, tg, opts, chest_ok, loc, trans, tpose_m=None):
+def _ik_block(character, cal, tg, opts, chest_ok, loc, trans, tpose_m=None, keep=slice(None), box=1):
     """The IK of one block of frames (see solve_ik): writes the joints it
-    solves into loc (F, J, 4) and trans (F, J, 3, character units), which
-    hold the T-pose elsewhere. Returns report values."""
+    solves for the frames `keep` (of the block's) into loc (frames, J, 4) and
+    trans (frames, J, 3, character units), which hold the T-pose elsewhere.
+    box: the swivel cost's moving-mean width (frames). Returns report values."""
     sk = character.skeleton
     um = sk.units_m
     roles = character.roles
@@ -559,10 +567,10 @@ def _ik_block(character, cal, tg, opts, chest_ok, loc, trans, tpose_m=None):
                           twist_share=0.0, normal_end=tg[f"n_{side}_leg"], swivel="normal",
                           name=f"{side}_leg"))
     reach: dict = {}
-    _solve_limbs(sk, limbs, grot_T, gpos_T, kin, opts.soft_reach_m, reach)
+    _solve_limbs(sk, limbs, grot_T, gpos_T, kin, opts.soft_reach_m, reach, box)
     for k, v in reach.items():
         irep[f"{k}_unreach"] = v
-    kin.write_into(loc, trans, um)
+    kin.write_into(loc, trans, um, keep)
     return irep
 
 
@@ -686,13 +694,14 @@ class _Kin:
     def refresh(self, j):
         self._drop(j)
 
-    def write_into(self, loc, trans, um):
-        """The locals and translations set in this block into loc (F, J, 4)
-        and trans (F, J, 3, in units of um metres); the others are left."""
+    def write_into(self, loc, trans, um, keep=slice(None)):
+        """The locals and translations set in this block, frames `keep`, into
+        loc (frames, J, 4) and trans (frames, J, 3, in units of um metres); the
+        others are left."""
         for j, q in self.L.items():
-            loc[:, j] = q
+            loc[:, j] = q[keep] if q.ndim > 1 else q
         for j, t in self.T.items():
-            trans[:, j] = t / um
+            trans[:, j] = (t[keep] if t.ndim > 1 else t) / um
 
 
 def _bend_chain(sk, top, bottom, D_top, D_bottom, grot_T, gpos_T, kin, target, irep, name):
@@ -758,7 +767,7 @@ BEND_MOTION = {"arm": (0.0, 0.0, 1.0), "leg": (0.0, 0.0, -1.0)}   # T-pose: elbo
 POLE = {"arm": (0.0, -1.0, -0.3), "leg": (0.0, 0.0, 1.0)}         # body-relative: elbows down and back, knees forward
 
 
-def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach):
+def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach, box=1):
     """Two-bone IK of several limbs at once, stacked on a leading axis.
 
     Each limb is a dict: joints a (base), b (middle), c (end), target (F, 3)
@@ -766,7 +775,8 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach):
     ("arm" / "leg"), D_body (F, 4) the trunk rotation its pole follows,
     twist_share (of the end's twist given to the lower bone), normal_end
     (F, 3) the paper's normal vector, swivel ("wrist": the most probable
-    wrist, else the normal vector), name (for reach)."""
+    wrist, else the normal vector), name (for reach). box: the swivel cost's
+    moving-mean width in frames."""
     G, P = kin.G, kin.P
     A = [l["a"] for l in limbs]
     B = [l["b"] for l in limbs]
@@ -789,7 +799,7 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach):
         bend_n[nv] = Q.cross(u[nv], np.stack([limbs[i]["normal_end"] for i in nv]))
     if sw:
         bend_n[sw] = _swivel_by_wrist(base[sw], target[sw], L1[sw], L2[sw], D_end[sw], dir1_T[sw], dir2_T[sw],
-                                      hinge_T[sw], soft)
+                                      hinge_T[sw], soft, box=box)
     w = np.clip(Q.norm(bend_n) / 0.4, 0.0, 1.0)[..., None]
     pole = Q.rotate(np.stack([l["D_body"] for l in limbs]),
                     np.array([POLE[k] for k in kinds])[:, None])
@@ -886,9 +896,17 @@ def _keep_above_floor(character, side, g_foot, p_ankle, gpos_T, grot_T):
 
 WRIST_SIGMA_DEG = (60.0, 40.0, 80.0)   # human ranges: pronation (twist about the forearm), deviation, flexion
 SWIVEL_SAMPLES = 12
+SWIVEL_SMOOTH_S = 0.067   # the time scale (about a Gaussian's sigma) over which the swivel's cost is averaged
 
 
-def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft, K=SWIVEL_SAMPLES):
+def _swivel_box(rate_hz: float) -> int:
+    """Odd moving-mean width whose three passes have about SWIVEL_SMOOTH_S of spread."""
+    sig = SWIVEL_SMOOTH_S * rate_hz
+    w = int(round(np.sqrt(4.0 * sig * sig + 1.0)))
+    return max(1, w | 1)
+
+
+def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft, K=SWIVEL_SAMPLES, box=1):
     """The elbow's swivel that makes the wrist's rotation the most probable.
 
     For candidate swivels phi about the shoulder-to-wrist axis u, the hand's
@@ -896,9 +914,19 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
     forearm (pronation), its turn about the elbow's hinge axis (deviation)
     and about the third axis (flexion), each weighed by its human range
     (WRIST_SIGMA_DEG). Swiveling turns the whole limb rigidly about u, so
-    W(phi) = conj(D2_0) R_u(-phi) D_end = R_u'(-phi) W_0 with u' = conj(D2_0) u:
-    one solve at phi = 0, then the cost of every candidate in closed form;
-    the best of K is refined by a parabola.
+    W(phi) = conj(D2_0) R_u(-phi) D_end = R_u'(-phi) W_0 with u' = conj(D2_0) u,
+    and with c, s = cos, sin(-phi/2), W(phi) = c W0 + s P: the squared
+    weighted rotation vector and |v|^2 are each A + B cos(phi) + C sin(phi).
+    One solve at phi = 0 gives the coefficients, every candidate's cost
+    follows in closed form, and the best of K is refined by a parabola.
+
+    Along time the coefficients are averaged (box: moving-mean width in
+    frames, three passes) so that of two near-equal swivels the one that
+    stays best wins and the choice does not flicker. phi is measured from a
+    reference direction that turns with u; the average is taken in a frame
+    carried along by parallel transport (the reference's own turn from frame
+    to frame, accumulated), so it compares the same physical swivels even
+    where the reference spins (an arm pointing along it).
     Arrays are stacked limbs: base, target (n, F, 3), D_end (n, F, 4), L1, L2
     (n, 1), dir1_T, dir2_T, hinge_T (n, 3). Returns bend directions (n, F, 3)
     for two_bone."""
@@ -911,8 +939,6 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
     D2_0 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], end - mid, nrm)
     W0 = Q.mul(Q.conj(D2_0), D_end)
     up = Q.rotate(Q.conj(D2_0), u)
-    # W(phi) = c W0 + s P with c, s = cos, sin(-phi/2) and P = (0, up) W0: every
-    # quantity the cost needs is a quadratic form in (c, s), made once here
     P = Q.mul(np.concatenate([np.zeros(up.shape[:-1] + (1,)), up], axis=-1), W0)
     axes = np.stack([dir2_T, hinge_T, _unit(np.cross(dir2_T, hinge_T))], axis=-2)   # (n, 3, 3), rows
     inv_sig2 = 1.0 / np.radians(np.array(WRIST_SIGMA_DEG)) ** 2
@@ -920,22 +946,42 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
     A0, A1 = v0 @ np.swapaxes(axes, -1, -2), v1 @ np.swapaxes(axes, -1, -2)
     qa, qb, qg = (A0 * A0) @ inv_sig2, (A0 * A1) @ inv_sig2, (A1 * A1) @ inv_sig2
     na, nb, ng = Q.dot(v0, v0), Q.dot(v0, v1), Q.dot(v1, v1)
-    phis = np.linspace(0, 2 * np.pi, K, endpoint=False)
-    ex = (slice(None),) + (None,) * qa.ndim
-    c = np.cos(-phis / 2)[ex]
-    sn = np.sin(-phis / 2)[ex]
-    cc, cs, ss = c * c, 2.0 * c * sn, sn * sn
+    # c^2 = (1 + cos phi)/2, s^2 = (1 - cos phi)/2, 2cs = -sin phi
+    coef = np.stack([0.5 * (qa + qg), 0.5 * (qa - qg), -qb,           # the weighted squared rotation vector
+                     0.5 * (na + ng), 0.5 * (na - ng), -nb])          # |v|^2 = sin^2(angle/2)
+    shift = np.zeros(u.shape[:-1])
+    if box > 1 and u.shape[-2] > 1:
+        # the reference's turn about u from frame to frame against the previous one carried
+        # over by the shortest rotation: phi_t + shift_t names the same swivel in every frame
+        carried = Q.rotate(Q.between(u[..., :-1, :], u[..., 1:, :]), a[..., :-1, :])
+        turn = np.arctan2(Q.dot(Q.cross(carried, a[..., 1:, :]), u[..., 1:, :]), Q.dot(carried, a[..., 1:, :]))
+        shift[..., 1:] = np.cumsum(turn, axis=-1)
+        cs_, sn_ = np.cos(shift), np.sin(shift)
+        for i in (1, 4):     # B cos(phi) + C sin(phi) with phi = psi - shift, as functions of psi
+            B, Cc = coef[i].copy(), coef[i + 1].copy()
+            coef[i], coef[i + 1] = B * cs_ - Cc * sn_, B * sn_ + Cc * cs_
+        ct = np.moveaxis(coef, -1, 0)
+        for _ in range(3):
+            ct = C.moving_mean(ct, box)
+        coef = np.moveaxis(ct, 0, -1).copy()
+        for i in (1, 4):     # back in each frame's own phi: only differences of shift matter
+            B, Cc = coef[i].copy(), coef[i + 1].copy()
+            coef[i], coef[i + 1] = B * cs_ + Cc * sn_, Cc * cs_ - B * sn_
+    psis = np.linspace(0, 2 * np.pi, K, endpoint=False)    # candidates in the frame's own phi
+    ex = (slice(None),) + (None,) * shift.ndim
+    cph, sph = np.cos(psis)[ex], np.sin(psis)[ex]
+    quad = coef[0] + coef[1] * cph + coef[2] * sph                      # (K, n, F)
     # the log map from the vector part: angle = 2 arcsin(|v|) (the sign of w does not matter here)
-    sv = np.sqrt(np.clip(cc * na + cs * nb + ss * ng, 0.0, 1.0))
+    sv = np.sqrt(np.clip(coef[3] + coef[4] * cph + coef[5] * sph, 0.0, 1.0))
     k_ = np.where(sv > 1e-9, 2.0 * np.arcsin(sv) / np.maximum(sv, 1e-9), 2.0)
-    costs = k_ * k_ * (cc * qa + cs * qb + ss * qg)                     # (K, n, F)
+    costs = k_ * k_ * quad
     k = np.argmin(costs, axis=0)[None]
     c0 = np.take_along_axis(costs, k, 0)[0]
     cm = np.take_along_axis(costs, (k - 1) % K, 0)[0]
     cp = np.take_along_axis(costs, (k + 1) % K, 0)[0]
     den = cm - 2 * c0 + cp
     off = np.where(den > 1e-12, 0.5 * (cm - cp) / np.where(den > 1e-12, den, 1.0), 0.0)
-    ph = phis[k[0]] + np.clip(off, -0.5, 0.5) * (2 * np.pi / K)
+    ph = psis[k[0]] + np.clip(off, -0.5, 0.5) * (2 * np.pi / K)
     return np.cos(ph)[..., None] * a + np.sin(ph)[..., None] * b
 
 

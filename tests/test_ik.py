@@ -104,3 +104,29 @@ def test_soft_reach_is_continuous_and_bounded():
     assert np.all(np.diff(s) >= 0) and s.max() < 1.0
     assert np.allclose(s[d < 0.95], d[d < 0.95])
     assert np.abs(np.diff(s, 2)).max() < 1e-3
+
+
+def test_swivel_averaged_along_time_holds_through_the_reference_singularity():
+    """A bent arm sweeping through +Z (where the swivel's reference direction
+    u x Z spins half a turn in a few frames) with the elbow down and a
+    straight wrist: the time-averaged most-probable-wrist swivel keeps the
+    elbow down in every frame (averaging at equal phi without carrying the
+    reference along would mix opposite swivels there)."""
+    from mocap7 import solve as S
+    F = 61
+    y = np.linspace(-0.4, 0.4, F)
+    u = np.stack([np.full(F, 1e-3), y, np.ones(F)], -1)
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    L1 = L2 = 0.3
+    base = np.zeros((F, 3))
+    target = base + u * np.sqrt(2) * 0.3                     # elbow at 90 degrees
+    down = np.array([0.0, -1.0, 0.0])
+    dir_T = np.array([1.0, 0.0, 0.0])
+    hinge_T = np.cross(dir_T, [0.0, 0.0, 1.0])
+    mid, end, _, _, nrm = ik.two_bone(base, target, L1, L2, np.broadcast_to(down, (F, 3)))
+    D2 = ik.frame_rotation(dir_T, hinge_T, end - mid, nrm)  # the hand straight on the forearm
+    bend = S._swivel_by_wrist(base[None], target[None], np.array([[L1]]), np.array([[L2]]), D2[None],
+                              dir_T[None], dir_T[None], hinge_T[None], 0.0, box=5)[0]
+    want = down - np.sum(down * u, -1, keepdims=True) * u
+    cosang = np.sum(bend * want, -1) / np.linalg.norm(bend, axis=-1) / np.linalg.norm(want, axis=-1)
+    assert np.degrees(np.arccos(np.clip(cosang, -1, 1))).max() < 3.0

@@ -67,5 +67,7 @@ def test_ik_over_two_processes_equals_one():
     finally:
         S.IK_BLOCK = old
     assert two.report["ik"]["ik_workers"] == 2
-    np.testing.assert_allclose(two.motion.rotations, one.motion.rotations, atol=1e-12)
+    # q and -q are one rotation (a quaternion near w = 0 may come out with either sign)
+    dots = np.abs(np.sum(two.motion.rotations * one.motion.rotations, axis=-1))
+    np.testing.assert_allclose(dots, 1.0, atol=1e-12)
     np.testing.assert_allclose(two.motion.translations, one.motion.translations, atol=1e-12)
