@@ -207,7 +207,24 @@ def channels_to_local(skel: Skeleton, data: np.ndarray):
 
 
 def local_to_channels(skel: Skeleton, rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
-    """Local rotations/translations -> (F, C) channel values (degrees, units)."""
+    """Local rotations/translations -> (F, C) channel values (degrees, units).
+
+    Rotations become Euler angles in each joint's channel order, unwrapped
+    along the frames (no +-180 jumps). Computed block by block (see
+    `_ChannelStream`); the numbers are bit for bit those of the plain
+    per-joint `quat.to_euler` + `np.unwrap` formulation (`_local_to_channels_plain`)."""
+    cs = _ChannelStream.make(skel, rot, trans)
+    if cs is None:
+        return _local_to_channels_plain(skel, rot, trans)
+    out = np.empty((cs.frames, cs.nch))
+    for a in range(0, cs.frames, _EULER_BLOCK):
+        b = min(cs.frames, a + _EULER_BLOCK)
+        cs.fill(a, b, out[a:b])
+    return out
+
+
+def _local_to_channels_plain(skel: Skeleton, rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
+    """The reference formulation (and the path for anything but float64 input)."""
     F = rot.shape[0]
     cols = []
     for j in range(skel.n):
@@ -233,6 +250,178 @@ def local_to_channels(skel: Skeleton, rot: np.ndarray, trans: np.ndarray) -> np.
 
 def _unwrap_deg(e: np.ndarray) -> np.ndarray:
     return np.degrees(np.unwrap(np.radians(e), axis=0))
+
+
+# Frames per block of the Euler conversion (the working set stays in cache).
+_EULER_BLOCK = 4000
+_PI = np.pi
+_TWO_PI = 2 * np.pi
+
+
+def _mat_elem_into(w, v, a: int, b: int, negate: bool = False) -> np.ndarray:
+    """m[a, b] of the rotation matrix, the same float operations as
+    quat._mat_elem (so the same bits), optionally negated (exact)."""
+    if a == b:
+        o1, o2 = [v[i] for i in range(3) if i != a]
+        t = o1 * o1
+        t += o2 * o2
+        t *= 2.0
+        np.subtract(1.0, t, out=t)
+    else:
+        c = 3 - a - b
+        t = v[a] * v[b]
+        u = w * v[c]
+        if (b - a) % 3 == 1:
+            t -= u
+        else:
+            t += u
+        t *= 2.0
+    if negate:
+        np.negative(t, out=t)
+    return t
+
+
+def _euler_block(q: np.ndarray, order: str, out: np.ndarray) -> None:
+    """Euler angles (radians) of quaternions q (..., 4) into out (..., 3):
+    quat.to_euler's formulas, elementwise the same operations, without the
+    full matrix and with the gimbal-lock branch only where it is taken."""
+    i, j, k = ("XYZ".index(c) for c in order)
+    pos = (j - i) % 3 == 1                   # sign of the permutation
+    w, v = q[..., 0], (q[..., 1], q[..., 2], q[..., 3])
+    sb = _mat_elem_into(w, v, i, k, negate=not pos)
+    np.clip(sb, -1.0, 1.0, out=sb)
+    out[..., 1] = np.arcsin(sb)
+    out[..., 0] = np.arctan2(_mat_elem_into(w, v, j, k, negate=pos), _mat_elem_into(w, v, k, k))
+    out[..., 2] = np.arctan2(_mat_elem_into(w, v, i, j, negate=pos), _mat_elem_into(w, v, i, i))
+    np.abs(sb, out=sb)
+    lock = sb > 1.0 - 1e-10
+    if lock.any():
+        ql = q[lock]
+        wl, vl = ql[:, 0], (ql[:, 1], ql[:, 2], ql[:, 3])
+        ol = out[lock]
+        ol[:, 0] = np.arctan2(_mat_elem_into(wl, vl, k, j, negate=not pos), _mat_elem_into(wl, vl, j, j))
+        ol[:, 2] = 0.0
+        out[lock] = ol
+
+
+class _ChannelStream:
+    """Channel values of consecutive frame blocks, with the unwrap state
+    (last wrapped angles, the running 2 pi correction) carried between
+    blocks, so that any blocking gives the numbers of one np.unwrap over
+    the whole take."""
+
+    @classmethod
+    def make(cls, skel: Skeleton, rot: np.ndarray, trans: np.ndarray):
+        """The stream, or None when only the plain formulation applies
+        (input not float64, channels that are neither rotation nor position).
+        Raises DataError for a joint that cannot be written, like the plain path."""
+        plan = []                        # (order, joints, columns (G, 3))
+        pos = []                         # (column, joint, axis)
+        col = 0
+        plain = False
+        for j in range(skel.n):
+            ch = skel.channels[j]
+            raxes = "".join(c[0].upper() for c in ch if c.lower().endswith("rotation"))
+            if raxes and len(raxes) != 3:
+                raise DataError(f"joint {skel.names[j]}: {len(raxes)} rotation channels are not supported for output")
+            rcols = []
+            for c in ch:
+                cl = c.lower()
+                if cl.endswith("position"):
+                    pos.append((col, j, "xyz".index(cl[0])))
+                else:
+                    rcols.append(col)
+                col += 1
+            if len(rcols) != len(raxes) or any(a not in "XYZ" for a in raxes):
+                plain = True
+            if raxes:
+                for g in plan:
+                    if g[0] == raxes:
+                        g[1].append(j)
+                        g[2].append(rcols)
+                        break
+                else:
+                    plan.append((raxes, [j], [rcols]))
+        rot = np.asarray(rot)
+        trans = np.asarray(trans)
+        if plain or rot.dtype != np.float64 or trans.dtype != np.float64 or rot.ndim != 3 or trans.ndim != 3:
+            return None
+        return cls(rot, trans, col, plan, pos)
+
+    def __init__(self, rot, trans, nch, plan, pos):
+        self.rot, self.trans = rot, trans
+        self.frames, self.nch = rot.shape[0], nch
+        self.groups = []
+        for order, joints, cols in plan:
+            joints = np.array(joints)
+            cols = np.array(cols).reshape(-1)
+            jsel = slice(joints[0], joints[-1] + 1) if np.all(np.diff(joints) == 1) else joints
+            csel = slice(cols[0], cols[-1] + 1) if np.all(np.diff(cols) == 1) else cols
+            K = cols.size
+            # prev: the last wrapped angles of the block before; carry: the
+            # correction summed so far (np.unwrap's cumsum, sequential)
+            self.groups.append({"order": order, "jsel": jsel, "csel": csel, "K": K,
+                                "prev": None, "carry": np.zeros(K)})
+        self.pos = pos
+        self.next = 0
+
+    def fill(self, a: int, b: int, out: np.ndarray) -> None:
+        """Channel values of frames a..b-1 into out (b - a, C); blocks in order."""
+        if a != self.next:
+            raise ValueError("channel blocks must come in order")
+        self.next = b
+        n = b - a
+        for c, j, ax in self.pos:
+            out[:, c] = self.trans[a:b, j, ax]
+        for g in self.groups:
+            q = self.rot[a:b, g["jsel"]]
+            e = np.empty(q.shape[:-1] + (3,))
+            _euler_block(q, g["order"], e)
+            r = e.reshape(n, g["K"])
+            # the plain path: degrees, then radians again for np.unwrap
+            np.degrees(r, out=r)
+            np.radians(r, out=r)
+            self._unwrap(g, r)
+            np.degrees(r, out=r)
+            out[:, g["csel"]] = r
+
+    @staticmethod
+    def _unwrap(g: dict, r: np.ndarray) -> None:
+        """np.unwrap(axis=0) in place, continued from the previous block."""
+        n = r.shape[0]
+        prev = g["prev"]
+        if n == 0:
+            return
+        if prev is None:
+            dd = np.empty_like(r)
+            dd[0] = 0.0
+            np.subtract(r[1:], r[:-1], out=dd[1:])
+        else:
+            dd = np.empty_like(r)
+            np.subtract(r[0], prev, out=dd[0])
+            np.subtract(r[1:], r[:-1], out=dd[1:])
+        g["prev"] = r[-1].copy()
+        # np.unwrap leaves a step alone when |step| < pi; NaN steps are corrected (to NaN)
+        big = ~(np.abs(dd) < _PI)
+        carry = g["carry"]
+        # np.unwrap adds its (mostly zero) correction to every frame but the
+        # first: + 0.0 turns -0.0 into 0.0, kept for bit-identical values
+        r[0 if prev is not None else 1:] += 0.0
+        active = np.flatnonzero(big.any(axis=0) | (carry != 0))
+        if active.size == 0:
+            return
+        d = dd[:, active]
+        bs = big[:, active]
+        ph = np.zeros_like(d)
+        dv = d[bs]
+        # np.unwrap's own operations, on the steps that matter
+        ddmod = np.mod(dv - (-_PI), _TWO_PI) + (-_PI)
+        np.copyto(ddmod, _PI, where=(ddmod == -_PI) & (dv > 0))
+        ph[bs] = ddmod - dv
+        ph[0] += carry[active]
+        np.cumsum(ph, axis=0, out=ph)
+        carry[active] = ph[-1]
+        r[:, active] = r[:, active] + ph
 
 
 def hierarchy_text(skel: Skeleton) -> str:

@@ -67,3 +67,88 @@ def test_broken_files_give_one_line(text, msg):
     with pytest.raises(DataError, match=msg) as e:
         bvh.parse(text, "x.bvh")
     assert "\n" not in str(e.value)
+def _same_bits(a, b):
+    a, b = np.asarray(a), np.asarray(b)
+    return a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a.view(np.int64), b.view(np.int64))
+
+
+def _smooth_motion(skel, F, seed=0, wraps=True):
+    """Smooth random local rotations (Euler angles that sweep through +-180
+    several times and pass near and exactly through gimbal lock) and root
+    translations."""
+    r = np.random.default_rng(seed)
+    J = skel.n
+    t = np.arange(F)[:, None]
+    ang = np.cumsum(r.normal(0, 0.08, (F, J, 3)), axis=0)
+    if wraps:
+        ang[:, :, 0] += np.linspace(0, 7 * np.pi, F)[:, None] * np.sign(r.normal(size=J))
+    ang[:, :, 1] = np.clip(ang[:, :, 1], -np.pi / 2, np.pi / 2)    # the middle angle lands on +-90
+    ang[F // 3, :, 1] = np.pi / 2 - 1e-12
+    ang[F // 2, :, 1] = -np.pi / 2
+    rot = np.empty((F, J, 4))
+    for j in range(J):
+        order = skel.rotation_order(j)
+        rot[:, j] = Q.from_euler(ang[:, j], order)
+    rot[1::5] *= -1.0                          # q and -q: the same rotation
+    trans = np.broadcast_to(skel.offsets, (F, J, 3)).copy()
+    trans[:, 0] += np.cumsum(r.normal(0, 0.5, (F, 3)), axis=0) + t * 0.01
+    return rot, trans
+
+
+def _mixed_skeleton():
+    """Rotation orders mixed (so the joints of one order are not contiguous),
+    position channels on a non-root joint, a joint without channels, channel
+    names in odd case."""
+    names = ["root", "a", "b", "c", "d", "e", "f"]
+    parents = [-1, 0, 1, 0, 3, 4, 5]
+    offsets = np.arange(21, dtype=float).reshape(7, 3)
+    channels = [["Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation"],
+                ["Zrotation", "Yrotation", "Xrotation"],
+                ["Xrotation", "Yrotation", "Zrotation"],
+                ["Yrotation", "xposition", "Zrotation", "Zposition", "Xrotation", "Yposition"],
+                [],
+                ["yrotation", "zrotation", "xrotation"],
+                ["Zrotation", "Xrotation", "Yrotation"]]
+    from mocap7.skeleton import Skeleton
+    return Skeleton(names, np.array(parents), offsets, channels, {})
+
+
+def test_local_to_channels_bit_identical_across_block_boundaries_with_wraps_and_gimbal_lock(monkeypatch):
+    ch = default_character()
+    F = 700
+    rot, trans = _smooth_motion(ch.skeleton, F, seed=1)
+    want = bvh._local_to_channels_plain(ch.skeleton, rot, trans)
+    assert (np.abs(np.diff(want, axis=0)) > 180).sum() == 0     # unwrapped
+    assert np.abs(want).max() > 360                             # and it had to be
+    for block in (1, 2, 7, 64, 699, 700, 4000):
+        monkeypatch.setattr(bvh, "_EULER_BLOCK", block)
+        assert _same_bits(bvh.local_to_channels(ch.skeleton, rot, trans), want), block
+
+
+def test_local_to_channels_bit_identical_other_orders_positions_and_odd_channels():
+    skel = _mixed_skeleton()
+    rot, trans = _smooth_motion(skel, 300, seed=2)
+    trans[:, 3] += np.random.default_rng(0).normal(0, 5, (300, 3))
+    got = bvh.local_to_channels(skel, rot, trans)
+    assert _same_bits(got, bvh._local_to_channels_plain(skel, rot, trans))
+    assert got.shape == (300, 6 + 3 + 3 + 6 + 0 + 3 + 3)
+
+
+def test_local_to_channels_nan_frame_matches_the_plain_path():
+    # np.unwrap carries a NaN step into every later frame; so does the blocked path
+    ch = default_character()
+    rot, trans = _smooth_motion(ch.skeleton, 120, seed=4)
+    rot[50, 3] = np.nan
+    got = bvh.local_to_channels(ch.skeleton, rot, trans)
+    want = bvh._local_to_channels_plain(ch.skeleton, rot, trans)
+    assert np.array_equal(got, want, equal_nan=True)
+
+
+def test_local_to_channels_single_frame_and_float32_input():
+    ch = default_character()
+    rot, trans = _smooth_motion(ch.skeleton, 5, seed=5)
+    assert _same_bits(bvh.local_to_channels(ch.skeleton, rot[:1], trans[:1]),
+                      bvh._local_to_channels_plain(ch.skeleton, rot[:1], trans[:1]))
+    r32, t32 = rot.astype(np.float32), trans.astype(np.float32)
+    assert np.array_equal(bvh.local_to_channels(ch.skeleton, r32, t32),
+                          bvh._local_to_channels_plain(ch.skeleton, r32, t32))
