@@ -487,7 +487,113 @@ def format_table(values: np.ndarray, decimals: int = 5) -> bytes:
     Fixed-point, every number right-aligned in one width (enough for the
     largest integer part of the table), a space between columns and '\n'
     after each row; digits come from lookup tables (vectorised, no per-value
-    Python). Values are rounded to `decimals` places, half away from zero."""
+    Python). Values are rounded to `decimals` places, half away from zero;
+    non-finite values are written as 0."""
+    return bytes(_TableFormatter(decimals).format(values))
+
+
+class _TableFormatter:
+    """`format_table` into reused buffers: `format(v)` returns the text of
+    the table as a uint8 array (valid until the next call) or bytes.
+
+    Every number is one fixed-width field, so the table is a (F, C) array
+    of records {head: sign and integer part, right-aligned; tail: '.',
+    the decimals and the separator}; each part is one lookup (np.take) in a
+    table of byte strings. Same bytes as `_format_table_plain`."""
+
+    def __init__(self, decimals: int):
+        self.decimals = decimals
+        self.scale = 10 ** decimals
+        self.fast = 0 <= decimals <= 6
+        self._ws: dict = {}
+        self._tabs: dict = {}
+        self._out = np.empty(0, np.uint8)
+
+    def _buf(self, name, shape, dtype):
+        a = self._ws.get(name)
+        size = int(np.prod(shape))
+        if a is None or a.dtype != dtype or a.size < size:
+            a = self._ws[name] = np.empty(max(size, 1), dtype)
+        return a[:size].reshape(shape)
+
+    def _tables(self, digits: int):
+        if digits not in self._tabs:
+            d = self.decimals
+            frac, signed = _digit_tables(d, digits + 1)
+            head = np.ascontiguousarray(signed).view(f"V{digits + 1}").reshape(-1)
+            if d:
+                t = np.empty((10 ** d, d + 2), np.uint8)
+                t[:, 0] = ord(".")
+                t[:, 1:-1] = frac
+            else:
+                t = np.empty((1, 1), np.uint8)
+            t[:, -1] = ord(" ")
+            self._tabs[digits] = (head, t.view(f"V{t.shape[1]}").reshape(-1))
+        return self._tabs[digits]
+
+    def format(self, values: np.ndarray):
+        v = np.asarray(values, dtype=np.float64)
+        F, C = v.shape
+        if F == 0:
+            return b""
+        if C == 0:
+            return b"\n" * F
+        if not self.fast:
+            return _format_table_plain(v, self.decimals)
+        hi, lo = float(v.max()), float(v.min())
+        if not (math.isfinite(hi) and math.isfinite(lo)):
+            v = np.where(np.isfinite(v), v, 0.0)
+            hi, lo = float(v.max()), float(v.min())
+        scale = self.scale
+        # the largest rounded magnitude is the rounding of the largest |v|
+        top = math.floor(max(hi, -lo) * scale + 0.5)
+        if top >= 10 ** (6 + self.decimals):
+            return _format_table_plain(v, self.decimals)   # wide numbers (or too large): rare
+        digits = max(1, len(str(top // scale)))
+        head, tail = self._tables(digits)
+        iw = digits + 1
+        W = iw + tail.dtype.itemsize
+        rec = np.dtype({"names": ["h", "t"], "formats": [head.dtype, tail.dtype], "offsets": [0, iw], "itemsize": W})
+        if self._out.size < F * C * W:
+            self._out = np.empty(F * C * W, np.uint8)
+        out = self._out[:F * C * W].reshape(F, C * W)
+        recs = out.view(rec)                          # (F, C)
+        # rounded |v| * 10^d (exact integers in float64), as the plain path
+        iv = self._buf("iv", (F, C), np.float64)
+        np.abs(v, out=iv)
+        iv *= scale
+        iv += 0.5
+        np.floor(iv, out=iv)
+        neg = self._buf("neg", (F, C), np.bool_)
+        np.less(v, 0, out=neg)
+        pos = self._buf("pos", (F, C), np.bool_)
+        np.greater(iv, 0, out=pos)
+        neg &= pos                                     # no '-0.0000'
+        # integer part: iv < 2^53 and scale <= 10^6 so the float quotient floors exactly
+        ip = self._buf("ip", (F, C), np.float64)
+        np.divide(iv, scale, out=ip)
+        np.floor(ip, out=ip)
+        fr = self._buf("fr", (F, C), np.float64)
+        np.multiply(ip, scale, out=fr)
+        np.subtract(iv, fr, out=fr)                    # the decimals, exact
+        np.add(ip, 10 ** digits, out=ip, where=neg)   # the second half of the head table has the '-'
+        k = self._buf("k", (F, C), np.intp)
+        g = self._buf("gh", (F, C), head.dtype)
+        np.copyto(k, ip, casting="unsafe")
+        np.take(head, k, out=g, mode="clip")
+        recs["h"] = g
+        g = self._buf("gt", (F, C), tail.dtype)
+        np.copyto(k, fr, casting="unsafe")
+        np.take(tail, k, out=g, mode="clip")
+        recs["t"] = g
+        out[:, -1] = ord("\n")
+        return out.reshape(-1)
+
+
+def _format_table_plain(values: np.ndarray, decimals: int = 5) -> bytes:
+    """The reference formulation of `format_table` (and the path for the
+    rare tables it does not take: integer parts over 6 digits, more than 6
+    decimals)."""
     v = np.asarray(values, dtype=np.float64)
     F, C = v.shape
     if F == 0:
@@ -534,15 +640,48 @@ def dumps_header(skel: Skeleton, frames: int, frame_time: float) -> bytes:
 def write(path: str, motion: Motion, decimals: int = 4, force: bool = True) -> None:
     """Write a Motion as BVH (atomically; '-' is stdout)."""
     from .fileio import atomic_output
-    data = local_to_channels(motion.skeleton, motion.rotations, motion.translations)
+    skel = motion.skeleton
+    cs = _ChannelStream.make(skel, motion.rotations, motion.translations)
+    if cs is None:
+        data = _local_to_channels_plain(skel, motion.rotations, motion.translations)
+        with atomic_output(path, force=force) as f:
+            write_to(f, skel, data, motion.frame_time, decimals)
+        return
+    # the channel values computed block by block (in a reused buffer), each
+    # block written as soon as formatted: the (F, C) table never exists whole
+    buf = np.empty((min(_WRITE_CHUNK, cs.frames), cs.nch))
+
+    def block(a, b):
+        v = buf[:b - a]
+        for s in range(a, b, _EULER_BLOCK):
+            e = min(b, s + _EULER_BLOCK)
+            cs.fill(s, e, v[s - a:e - a])
+        return v
+
     with atomic_output(path, force=force) as f:
-        write_to(f, motion.skeleton, data, motion.frame_time, decimals)
+        _write_blocks(f, skel, cs.frames, motion.frame_time, decimals, _WRITE_CHUNK, block)
 
 
 def write_to(f, skel: Skeleton, data: np.ndarray, frame_time: float, decimals: int = 4, chunk: int = 20000):
-    f.write(dumps_header(skel, data.shape[0], frame_time))
-    for a in range(0, data.shape[0], chunk):
-        f.write(format_table(data[a:a + chunk], decimals))
+    """The BVH text of `data` (F, C channel values) to the binary file f.
+    Numbers are right-aligned to the widest of each `chunk` frames. The
+    frame blocks are handed to f.write as views of a reused buffer: f must
+    consume them in the call (files, pipes and BytesIO do)."""
+    data = np.asarray(data)
+    _write_blocks(f, skel, data.shape[0], frame_time, decimals, chunk, lambda a, b: data[a:b])
+
+
+# Frames per formatted (and written) block in `write`; the column width
+# follows the widest number of each block, so this is part of the output.
+_WRITE_CHUNK = 20000
+
+
+def _write_blocks(f, skel, frames, frame_time, decimals, chunk, block):
+    f.write(dumps_header(skel, frames, frame_time))
+    fmt = _TableFormatter(decimals)
+    for a in range(0, frames, chunk):
+        text = fmt.format(block(a, min(frames, a + chunk)))
+        f.write(text if isinstance(text, bytes) else memoryview(text))
 
 
 def guess_units_m(skel: Skeleton) -> float:

@@ -67,6 +67,19 @@ def test_broken_files_give_one_line(text, msg):
     with pytest.raises(DataError, match=msg) as e:
         bvh.parse(text, "x.bvh")
     assert "\n" not in str(e.value)
+
+
+# ---------------------------------------------------------------- the fast writer
+# bvh.write / write_to / format_table / local_to_channels are the fast, blocked
+# paths; bvh._format_table_plain and bvh._local_to_channels_plain are the plain
+# reference formulations they must match byte for byte (bit for bit).
+
+def _plain_bvh_bytes(skel, rot, trans, frame_time, decimals=4, chunk=20000):
+    data = bvh._local_to_channels_plain(skel, rot, trans)
+    return bvh.dumps_header(skel, data.shape[0], frame_time) + b"".join(
+        bvh._format_table_plain(data[a:a + chunk], decimals) for a in range(0, data.shape[0], chunk))
+
+
 def _same_bits(a, b):
     a, b = np.asarray(a), np.asarray(b)
     return a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a.view(np.int64), b.view(np.int64))
@@ -113,6 +126,78 @@ def _mixed_skeleton():
     return Skeleton(names, np.array(parents), offsets, channels, {})
 
 
+def test_format_table_rounding_carry_across_digit_boundary():
+    # 9.99995 rounds to 10.0000: one more integer digit, the width follows
+    for v in ([[9.99995, 1.0]], [[-9.99995, 1.0]], [[99.99995, 0.5]], [[999.99995, -0.99995]],
+              [[0.99995, 0.999949]], [[99999.99995, 1.0]], [[9.99994999, 9.99995001]]):
+        v = np.array(v)
+        assert bvh.format_table(v, 4) == bvh._format_table_plain(v, 4)
+    assert bvh.format_table(np.array([[9.99995]]), 4) == b" 10.0000\n"
+    assert bvh.format_table(np.array([[-0.99995, 3.0]]), 4) == b"-1.0000  3.0000\n"
+
+
+def test_format_table_negative_zero_is_written_as_zero():
+    v = np.array([[-0.0, 0.0, -0.00004, -0.00005, -1e-300, -0.000049999]])
+    out = bvh.format_table(v, 4)
+    assert out == bvh._format_table_plain(v, 4)
+    assert b"-0.0000" not in out
+    assert out.split()[3] == b"-0.0001"
+
+
+def test_format_table_non_finite_values_are_zero():
+    v = np.array([[np.nan, 1.5], [np.inf, -np.inf], [-2.25, np.nan]])
+    out = bvh.format_table(v, 4)
+    assert out == bvh._format_table_plain(v, 4)
+    assert out.split()[:3] == [b"0.0000", b"1.5000", b"0.0000"]
+
+
+def test_format_table_wide_and_too_large_numbers_match_the_plain_path():
+    for big in (123456.78, -999999.99994, 999999.99995, 1234567.5, -3e8):
+        v = np.array([[big, 1.0], [0.5, -2.0]])
+        assert bvh.format_table(v, 4) == bvh._format_table_plain(v, 4)
+    with pytest.raises(ValueError, match="too large"):
+        bvh.format_table(np.array([[2e10]]), 4)
+
+
+@pytest.mark.parametrize("decimals", [0, 1, 3, 5, 6, 7])
+def test_format_table_other_decimals_match_the_plain_path(decimals):
+    r = np.random.default_rng(decimals)
+    v = r.normal(0, 200, (60, 9)) * r.choice([1e-3, 1, 10], (60, 9))
+    v[0, :4] = [0.5, -0.5, 2.5, -1.5]           # halves: away from zero
+    assert bvh.format_table(v, decimals) == bvh._format_table_plain(v, decimals)
+
+
+def test_format_table_shapes_one_row_one_column_empty():
+    for v in (np.zeros((1, 1)), np.array([[-3.25]]), np.zeros((0, 4)), np.zeros((3, 0)),
+              np.arange(7.0)[:, None], np.arange(12.0).reshape(3, 4)[:, ::2]):
+        assert bvh.format_table(v, 4) == bvh._format_table_plain(v, 4)
+
+
+def test_format_table_repeated_calls_reuse_buffers_without_leaks():
+    # one formatter, blocks of different widths and sizes: nothing of a
+    # previous (wider, longer) block may show in the next
+    fmt = bvh._TableFormatter(4)
+    r = np.random.default_rng(3)
+    for F, s in ((50, 1e4), (7, 1.0), (50, 1e2), (1, 1e5), (33, 0.1)):
+        v = r.normal(0, s, (F, 5))
+        assert bytes(fmt.format(v)) == bvh._format_table_plain(v, 4)
+
+
+def test_write_to_width_follows_each_chunk_at_chunk_boundaries():
+    ch = default_character()
+    r = np.random.default_rng(11)
+    F = 53
+    data = r.normal(0, 30, (F, 69))
+    data[20, 5] = 12345.6                  # one wide chunk among narrow ones
+    data[40:, :] *= 0.01
+    for chunk in (1, 7, 20, 21, 53, 1000):
+        f = io.BytesIO()
+        bvh.write_to(f, ch.skeleton, data, 0.01, 4, chunk=chunk)
+        want = bvh.dumps_header(ch.skeleton, F, 0.01) + b"".join(
+            bvh._format_table_plain(data[a:a + chunk], 4) for a in range(0, F, chunk))
+        assert f.getvalue() == want, chunk
+
+
 def test_local_to_channels_bit_identical_across_block_boundaries_with_wraps_and_gimbal_lock(monkeypatch):
     ch = default_character()
     F = 700
@@ -152,3 +237,41 @@ def test_local_to_channels_single_frame_and_float32_input():
     r32, t32 = rot.astype(np.float32), trans.astype(np.float32)
     assert np.array_equal(bvh.local_to_channels(ch.skeleton, r32, t32),
                           bvh._local_to_channels_plain(ch.skeleton, r32, t32))
+
+
+def test_write_two_rotation_channels_refused_before_any_output(tmp_path):
+    from mocap7.skeleton import Skeleton
+    skel = Skeleton(["r", "a"], np.array([-1, 0]), np.zeros((2, 3)),
+                    [["Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation"],
+                     ["Zrotation", "Xrotation"]], {})
+    m = Motion(skel, np.tile(Q.IDENTITY, (3, 2, 1)), np.zeros((3, 2, 3)), 0.01)
+    out = tmp_path / "x.bvh"
+    with pytest.raises(DataError, match="joint a: 2 rotation channels"):
+        bvh.write(str(out), m)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("F", [1, 2, 45])
+def test_write_file_bytes_identical_at_chunk_boundaries(tmp_path, monkeypatch, F):
+    # small write and Euler blocks (not dividing each other) put block
+    # boundaries everywhere: the file is still the plain one, byte for byte
+    skel = _mixed_skeleton()
+    rot, trans = _smooth_motion(skel, F, seed=6)
+    trans[:, 0] *= 100.0                       # wide root positions in some chunks
+    monkeypatch.setattr(bvh, "_WRITE_CHUNK", 10)
+    monkeypatch.setattr(bvh, "_EULER_BLOCK", 3)
+    p = tmp_path / "m.bvh"
+    bvh.write(str(p), Motion(skel, rot, trans, 1 / 120))
+    assert p.read_bytes() == _plain_bvh_bytes(skel, rot, trans, 1 / 120, 4, chunk=10)
+
+
+def test_write_default_chunks_bytes_identical_and_to_stdout(tmp_path, capsysbinary):
+    ch = default_character()
+    F = 20000 + 777                            # two write chunks, the Euler blocks straddle them
+    rot, trans = _smooth_motion(ch.skeleton, F, seed=7)
+    want = _plain_bvh_bytes(ch.skeleton, rot, trans, 0.01)
+    p = tmp_path / "m.bvh"
+    bvh.write(str(p), Motion(ch.skeleton, rot, trans, 0.01))
+    assert p.read_bytes() == want
+    bvh.write("-", Motion(ch.skeleton, rot[:30], trans[:30], 0.01))
+    assert capsysbinary.readouterr().out == _plain_bvh_bytes(ch.skeleton, rot[:30], trans[:30], 0.01)
