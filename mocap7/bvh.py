@@ -493,13 +493,17 @@ def format_table(values: np.ndarray, decimals: int = 5) -> bytes:
 
 
 class _TableFormatter:
-    """`format_table` into reused buffers: `format(v)` returns the text of
-    the table as a uint8 array (valid until the next call) or bytes.
+    """`format_table` into reused buffers: `format(v, slot)` returns the
+    text of the table as a uint8 array (valid until the next call with that
+    output slot) or bytes.
 
     Every number is one fixed-width field, so the table is a (F, C) array
     of records {head: sign and integer part, right-aligned; tail: '.',
     the decimals and the separator}; each part is one lookup (np.take) in a
-    table of byte strings. Same bytes as `_format_table_plain`."""
+    table of byte strings. Where the tail fits in 8 bytes and what is left
+    of them fits in the next record's head, the tails are written as
+    unaligned uint64 (a fast copy, unlike a 6-byte one) before the heads,
+    which then overwrite the spill. Same bytes as `_format_table_plain`."""
 
     def __init__(self, decimals: int):
         self.decimals = decimals
@@ -507,7 +511,7 @@ class _TableFormatter:
         self.fast = 0 <= decimals <= 6
         self._ws: dict = {}
         self._tabs: dict = {}
-        self._out = np.empty(0, np.uint8)
+        self._out: dict = {}
 
     def _buf(self, name, shape, dtype):
         a = self._ws.get(name)
@@ -528,10 +532,13 @@ class _TableFormatter:
             else:
                 t = np.empty((1, 1), np.uint8)
             t[:, -1] = ord(" ")
-            self._tabs[digits] = (head, t.view(f"V{t.shape[1]}").reshape(-1))
+            t8 = np.zeros((t.shape[0], 8), np.uint8)
+            t8[:, :min(8, t.shape[1])] = t[:, :8]
+            self._tabs[digits] = (head, t.view(f"V{t.shape[1]}").reshape(-1),
+                                  t8.view(np.uint64).reshape(-1) if t.shape[1] <= 8 else None)
         return self._tabs[digits]
 
-    def format(self, values: np.ndarray):
+    def format(self, values: np.ndarray, slot: int = 0):
         v = np.asarray(values, dtype=np.float64)
         F, C = v.shape
         if F == 0:
@@ -550,13 +557,17 @@ class _TableFormatter:
         if top >= 10 ** (6 + self.decimals):
             return _format_table_plain(v, self.decimals)   # wide numbers (or too large): rare
         digits = max(1, len(str(top // scale)))
-        head, tail = self._tables(digits)
+        head, tail, tail8 = self._tables(digits)
         iw = digits + 1
-        W = iw + tail.dtype.itemsize
+        T = tail.dtype.itemsize
+        W = iw + T
+        wide_tail = tail8 is not None and 8 - T <= iw
         rec = np.dtype({"names": ["h", "t"], "formats": [head.dtype, tail.dtype], "offsets": [0, iw], "itemsize": W})
-        if self._out.size < F * C * W:
-            self._out = np.empty(F * C * W, np.uint8)
-        out = self._out[:F * C * W].reshape(F, C * W)
+        n = F * C * W
+        if self._out.get(slot, np.empty(0, np.uint8)).size < n + 8:
+            self._out[slot] = np.empty(n + 8, np.uint8)    # + the spill of the last tail
+        buf = self._out[slot]
+        out = buf[:n].reshape(F, C * W)
         recs = out.view(rec)                          # (F, C)
         # rounded |v| * 10^d (exact integers in float64), as the plain path
         iv = self._buf("iv", (F, C), np.float64)
@@ -578,14 +589,19 @@ class _TableFormatter:
         np.subtract(iv, fr, out=fr)                    # the decimals, exact
         np.add(ip, 10 ** digits, out=ip, where=neg)   # the second half of the head table has the '-'
         k = self._buf("k", (F, C), np.intp)
+        np.copyto(k, fr, casting="unsafe")
+        if wide_tail:
+            g = self._buf("gt8", (F, C), np.uint64)
+            np.take(tail8, k, out=g, mode="clip")
+            np.ndarray((F, C), np.uint64, buffer=buf, offset=iw, strides=(C * W, W))[...] = g
+        else:
+            g = self._buf("gt", (F, C), tail.dtype)
+            np.take(tail, k, out=g, mode="clip")
+            recs["t"] = g
         g = self._buf("gh", (F, C), head.dtype)
         np.copyto(k, ip, casting="unsafe")
         np.take(head, k, out=g, mode="clip")
-        recs["h"] = g
-        g = self._buf("gt", (F, C), tail.dtype)
-        np.copyto(k, fr, casting="unsafe")
-        np.take(tail, k, out=g, mode="clip")
-        recs["t"] = g
+        recs["h"] = g                                   # after the tails: over their spill
         out[:, -1] = ord("\n")
         return out.reshape(-1)
 

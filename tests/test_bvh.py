@@ -275,3 +275,14 @@ def test_write_default_chunks_bytes_identical_and_to_stdout(tmp_path, capsysbina
     assert p.read_bytes() == want
     bvh.write("-", Motion(ch.skeleton, rot[:30], trans[:30], 0.01))
     assert capsysbinary.readouterr().out == _plain_bvh_bytes(ch.skeleton, rot[:30], trans[:30], 0.01)
+
+
+@pytest.mark.parametrize("decimals", range(7))
+def test_format_table_tail_spill_into_next_head_every_width(decimals):
+    # the 8-byte tail writes spill into the next number's head (overwritten
+    # after) or, for the very last number, past the end of the text
+    r = np.random.default_rng(20 + decimals)
+    for mag in (1, 9, 10, 99, 100, 1e3, 1e4, 1e5, 999999):
+        v = r.uniform(-mag, mag, (5, 3))
+        v[-1, -1] = -mag
+        assert bvh.format_table(v, decimals) == bvh._format_table_plain(v, decimals), mag
