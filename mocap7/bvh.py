@@ -254,6 +254,8 @@ def _unwrap_deg(e: np.ndarray) -> np.ndarray:
 
 # Frames per block of the Euler conversion (the working set stays in cache).
 _EULER_BLOCK = 4000
+# Values per sub-block of the table formatter (likewise).
+_FORMAT_ROWS = 1 << 15
 _PI = np.pi
 _TWO_PI = 2 * np.pi
 
@@ -538,6 +540,45 @@ class _TableFormatter:
                                   t8.view(np.uint64).reshape(-1) if t.shape[1] <= 8 else None)
         return self._tabs[digits]
 
+    def _records(self, v, recs, buf, head, tail, tail8, digits, iw, W):
+        """The records of rows v into recs (the same rows of the text; buf is
+        the text from their start on, for the uint64 tail view)."""
+        F, C = v.shape
+        scale = self.scale
+        # rounded |v| * 10^d (exact integers in float64), as the plain path
+        iv = self._buf("iv", (F, C), np.float64)
+        np.abs(v, out=iv)
+        iv *= scale
+        iv += 0.5
+        np.floor(iv, out=iv)
+        neg = self._buf("neg", (F, C), np.bool_)
+        np.less(v, 0, out=neg)
+        pos = self._buf("pos", (F, C), np.bool_)
+        np.greater(iv, 0, out=pos)
+        neg &= pos                                     # no '-0.0000'
+        # integer part: iv < 2^53 and scale <= 10^6 so the float quotient floors exactly
+        ip = self._buf("ip", (F, C), np.float64)
+        np.divide(iv, scale, out=ip)
+        np.floor(ip, out=ip)
+        fr = self._buf("fr", (F, C), np.float64)
+        np.multiply(ip, scale, out=fr)
+        np.subtract(iv, fr, out=fr)                    # the decimals, exact
+        np.add(ip, 10 ** digits, out=ip, where=neg)   # the second half of the head table has the '-'
+        k = self._buf("k", (F, C), np.intp)
+        np.copyto(k, fr, casting="unsafe")
+        if tail8 is not None:
+            g = self._buf("gt8", (F, C), np.uint64)
+            np.take(tail8, k, out=g, mode="clip")
+            np.ndarray((F, C), np.uint64, buffer=buf, offset=iw, strides=(C * W, W))[...] = g
+        else:
+            g = self._buf("gt", (F, C), tail.dtype)
+            np.take(tail, k, out=g, mode="clip")
+            recs["t"] = g
+        g = self._buf("gh", (F, C), head.dtype)
+        np.copyto(k, ip, casting="unsafe")
+        np.take(head, k, out=g, mode="clip")
+        recs["h"] = g                                   # after the tails: over their spill
+
     def format(self, values: np.ndarray, slot: int = 0):
         v = np.asarray(values, dtype=np.float64)
         F, C = v.shape
@@ -569,39 +610,11 @@ class _TableFormatter:
         buf = self._out[slot]
         out = buf[:n].reshape(F, C * W)
         recs = out.view(rec)                          # (F, C)
-        # rounded |v| * 10^d (exact integers in float64), as the plain path
-        iv = self._buf("iv", (F, C), np.float64)
-        np.abs(v, out=iv)
-        iv *= scale
-        iv += 0.5
-        np.floor(iv, out=iv)
-        neg = self._buf("neg", (F, C), np.bool_)
-        np.less(v, 0, out=neg)
-        pos = self._buf("pos", (F, C), np.bool_)
-        np.greater(iv, 0, out=pos)
-        neg &= pos                                     # no '-0.0000'
-        # integer part: iv < 2^53 and scale <= 10^6 so the float quotient floors exactly
-        ip = self._buf("ip", (F, C), np.float64)
-        np.divide(iv, scale, out=ip)
-        np.floor(ip, out=ip)
-        fr = self._buf("fr", (F, C), np.float64)
-        np.multiply(ip, scale, out=fr)
-        np.subtract(iv, fr, out=fr)                    # the decimals, exact
-        np.add(ip, 10 ** digits, out=ip, where=neg)   # the second half of the head table has the '-'
-        k = self._buf("k", (F, C), np.intp)
-        np.copyto(k, fr, casting="unsafe")
-        if wide_tail:
-            g = self._buf("gt8", (F, C), np.uint64)
-            np.take(tail8, k, out=g, mode="clip")
-            np.ndarray((F, C), np.uint64, buffer=buf, offset=iw, strides=(C * W, W))[...] = g
-        else:
-            g = self._buf("gt", (F, C), tail.dtype)
-            np.take(tail, k, out=g, mode="clip")
-            recs["t"] = g
-        g = self._buf("gh", (F, C), head.dtype)
-        np.copyto(k, ip, casting="unsafe")
-        np.take(head, k, out=g, mode="clip")
-        recs["h"] = g                                   # after the tails: over their spill
+        # rows in sub-blocks: the temporaries stay in cache
+        R = max(1, _FORMAT_ROWS // C)
+        for r0 in range(0, F, R):
+            r1 = min(F, r0 + R)
+            self._records(v[r0:r1], recs[r0:r1], buf[r0 * C * W:], head, tail, tail8 if wide_tail else None, digits, iw, W)
         out[:, -1] = ord("\n")
         return out.reshape(-1)
 

@@ -286,3 +286,15 @@ def test_format_table_tail_spill_into_next_head_every_width(decimals):
         v = r.uniform(-mag, mag, (5, 3))
         v[-1, -1] = -mag
         assert bvh.format_table(v, decimals) == bvh._format_table_plain(v, decimals), mag
+
+
+def test_format_table_sub_block_boundaries(monkeypatch):
+    # the formatter works through a table in row sub-blocks (one width for
+    # all of them): boundaries anywhere give the same text
+    r = np.random.default_rng(9)
+    v = r.normal(0, 50, (41, 6))
+    v[17, 2] = -54321.5
+    want = bvh._format_table_plain(v, 4)
+    for vals in (1, 6, 7, 35, 240, 1 << 20):
+        monkeypatch.setattr(bvh, "_FORMAT_ROWS", vals)
+        assert bvh.format_table(v, 4) == want, vals
