@@ -297,7 +297,13 @@ def _euler_block(q: np.ndarray, order: str, out: np.ndarray) -> None:
     out[..., 2] = np.arctan2(_mat_elem_into(w, v, i, j, negate=pos), _mat_elem_into(w, v, i, i))
     np.abs(sb, out=sb)
     lock = sb > 1.0 - 1e-10
-    if lock.any():
+    nlock = np.count_nonzero(lock)
+    if nlock * 8 > lock.size:
+        # mostly locked (a rig held at +-90 degrees): whole arrays, as quat.to_euler
+        a_l = np.arctan2(_mat_elem_into(w, v, k, j, negate=not pos), _mat_elem_into(w, v, j, j))
+        np.copyto(out[..., 0], a_l, where=lock)
+        np.copyto(out[..., 2], 0.0, where=lock)
+    elif nlock:
         ql = q[lock]
         wl, vl = ql[:, 0], (ql[:, 1], ql[:, 2], ql[:, 3])
         ol = out[lock]
@@ -406,24 +412,27 @@ class _ChannelStream:
         # np.unwrap leaves a step alone when |step| < pi; NaN steps are corrected (to NaN)
         big = ~(np.abs(dd) < _PI)
         carry = g["carry"]
-        # np.unwrap adds its (mostly zero) correction to every frame but the
-        # first: + 0.0 turns -0.0 into 0.0, kept for bit-identical values
-        r[0 if prev is not None else 1:] += 0.0
-        active = np.flatnonzero(big.any(axis=0) | (carry != 0))
-        if active.size == 0:
-            return
-        d = dd[:, active]
-        bs = big[:, active]
-        ph = np.zeros_like(d)
-        dv = d[bs]
-        # np.unwrap's own operations, on the steps that matter
-        ddmod = np.mod(dv - (-_PI), _TWO_PI) + (-_PI)
-        np.copyto(ddmod, _PI, where=(ddmod == -_PI) & (dv > 0))
-        ph[bs] = ddmod - dv
-        ph[0] += carry[active]
-        np.cumsum(ph, axis=0, out=ph)
-        carry[active] = ph[-1]
-        r[:, active] = r[:, active] + ph
+        first = 0 if prev is not None else 1        # np.unwrap leaves the take's first frame alone
+        jumps = np.flatnonzero(big.any(axis=0))
+        if jumps.size:
+            # columns with a step >= pi here: np.unwrap's own operations on
+            # those steps, its running sum continued from the carry
+            d = dd[:, jumps]
+            bs = big[:, jumps]
+            ph = np.zeros_like(d)
+            dv = d[bs]
+            ddmod = np.mod(dv - (-_PI), _TWO_PI) + (-_PI)
+            np.copyto(ddmod, _PI, where=(ddmod == -_PI) & (dv > 0))
+            ph[bs] = ddmod - dv
+            ph[0] += carry[jumps]
+            np.cumsum(ph, axis=0, out=ph)
+            rj = r[first:, jumps] + ph[first:]
+        # elsewhere the correction is the carry, constant over the block
+        # (0.0 mostly: + 0.0 turns -0.0 into 0.0, as np.unwrap's addition does)
+        r[first:] += carry
+        if jumps.size:
+            r[first:, jumps] = rj
+            carry[jumps] = ph[-1]
 
 
 def hierarchy_text(skel: Skeleton) -> str:

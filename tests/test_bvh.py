@@ -85,17 +85,20 @@ def _same_bits(a, b):
     return a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a.view(np.int64), b.view(np.int64))
 
 
-def _smooth_motion(skel, F, seed=0, wraps=True):
+def _smooth_motion(skel, F, seed=0, wraps=True, pinned=True):
     """Smooth random local rotations (Euler angles that sweep through +-180
-    several times and pass near and exactly through gimbal lock) and root
-    translations."""
+    several times and pass near and exactly through gimbal lock: often when
+    pinned, else at two frames) and root translations."""
     r = np.random.default_rng(seed)
     J = skel.n
     t = np.arange(F)[:, None]
     ang = np.cumsum(r.normal(0, 0.08, (F, J, 3)), axis=0)
     if wraps:
         ang[:, :, 0] += np.linspace(0, 7 * np.pi, F)[:, None] * np.sign(r.normal(size=J))
-    ang[:, :, 1] = np.clip(ang[:, :, 1], -np.pi / 2, np.pi / 2)    # the middle angle lands on +-90
+    if pinned:
+        ang[:, :, 1] = np.clip(ang[:, :, 1], -np.pi / 2, np.pi / 2)    # the middle angle lands on +-90
+    else:
+        ang[:, :, 1] = 1.5 * np.sin(ang[:, :, 1])
     ang[F // 3, :, 1] = np.pi / 2 - 1e-12
     ang[F // 2, :, 1] = -np.pi / 2
     rot = np.empty((F, J, 4))
@@ -198,10 +201,11 @@ def test_write_to_width_follows_each_chunk_at_chunk_boundaries():
         assert f.getvalue() == want, chunk
 
 
-def test_local_to_channels_bit_identical_across_block_boundaries_with_wraps_and_gimbal_lock(monkeypatch):
+@pytest.mark.parametrize("pinned", [True, False])      # gimbal lock in most frames / in two
+def test_local_to_channels_bit_identical_across_block_boundaries_with_wraps_and_gimbal_lock(monkeypatch, pinned):
     ch = default_character()
     F = 700
-    rot, trans = _smooth_motion(ch.skeleton, F, seed=1)
+    rot, trans = _smooth_motion(ch.skeleton, F, seed=1, pinned=pinned)
     want = bvh._local_to_channels_plain(ch.skeleton, rot, trans)
     assert (np.abs(np.diff(want, axis=0)) > 180).sum() == 0     # unwrapped
     assert np.abs(want).max() > 360                             # and it had to be
@@ -298,3 +302,20 @@ def test_format_table_sub_block_boundaries(monkeypatch):
     for vals in (1, 6, 7, 35, 240, 1 << 20):
         monkeypatch.setattr(bvh, "_FORMAT_ROWS", vals)
         assert bvh.format_table(v, 4) == want, vals
+
+
+def test_local_to_channels_negative_zero_first_frame_kept_when_the_column_wraps():
+    # np.unwrap leaves the first frame as it is (an identity rotation gives
+    # -0.0 there) and adds its correction to the others, also in a column
+    # that wraps past 180 in the same block
+    from mocap7.skeleton import Skeleton
+    skel = Skeleton(["r"], np.array([-1]), np.zeros((1, 3)), [["Zrotation", "Xrotation", "Yrotation"]], {})
+    z = np.radians([0.0, 90.0, 170.0, -170.0, -90.0, 0.0])
+    ang = np.stack([z, np.zeros(6), np.zeros(6)], -1)
+    rot = Q.from_euler(ang, "ZXY")[:, None]
+    rot[0, 0] = Q.IDENTITY
+    trans = np.zeros((6, 1, 3))
+    want = bvh._local_to_channels_plain(skel, rot, trans)
+    assert np.signbit(want[0, 0]) and want[0, 0] == 0
+    assert want[3, 0] > 180
+    assert _same_bits(bvh.local_to_channels(skel, rot, trans), want)
