@@ -352,8 +352,9 @@ class _ChannelStream:
                     plan.append((raxes, [j], [rcols]))
         rot = np.asarray(rot)
         trans = np.asarray(trans)
-        if plain or rot.dtype != np.float64 or trans.dtype != np.float64 or rot.ndim != 3 or trans.ndim != 3:
-            return None
+        if (plain or rot.dtype != np.float64 or trans.dtype != np.float64
+                or rot.shape != (rot.shape[0], skel.n, 4) or trans.shape != (rot.shape[0], skel.n, 3)):
+            return None                  # (the plain path also gives the errors of odd shapes)
         return cls(rot, trans, col, plan, pos)
 
     def __init__(self, rot, trans, nch, plan, pos):
@@ -504,9 +505,8 @@ def format_table(values: np.ndarray, decimals: int = 5) -> bytes:
 
 
 class _TableFormatter:
-    """`format_table` into reused buffers: `format(v, slot)` returns the
-    text of the table as a uint8 array (valid until the next call with that
-    output slot) or bytes.
+    """`format_table` into reused buffers: `format(v)` returns the text of
+    the table as a uint8 array (valid until the next call) or bytes.
 
     Every number is one fixed-width field, so the table is a (F, C) array
     of records {head: sign and integer part, right-aligned; tail: '.',
@@ -522,7 +522,7 @@ class _TableFormatter:
         self.fast = 0 <= decimals <= 6
         self._ws: dict = {}
         self._tabs: dict = {}
-        self._out: dict = {}
+        self._out = np.empty(0, np.uint8)
 
     def _buf(self, name, shape, dtype):
         a = self._ws.get(name)
@@ -588,7 +588,7 @@ class _TableFormatter:
         np.take(head, k, out=g, mode="clip")
         recs["h"] = g                                   # after the tails: over their spill
 
-    def format(self, values: np.ndarray, slot: int = 0):
+    def format(self, values: np.ndarray):
         v = np.asarray(values, dtype=np.float64)
         F, C = v.shape
         if F == 0:
@@ -603,10 +603,10 @@ class _TableFormatter:
             hi, lo = float(v.max()), float(v.min())
         scale = self.scale
         # the largest rounded magnitude is the rounding of the largest |v|
-        top = math.floor(max(hi, -lo) * scale + 0.5)
-        if top >= 10 ** (6 + self.decimals):
+        top = max(hi, -lo) * scale + 0.5
+        if not top < 10.0 ** (6 + self.decimals):
             return _format_table_plain(v, self.decimals)   # wide numbers (or too large): rare
-        digits = max(1, len(str(top // scale)))
+        digits = max(1, len(str(math.floor(top) // scale)))
         head, tail, tail8 = self._tables(digits)
         iw = digits + 1
         T = tail.dtype.itemsize
@@ -614,9 +614,9 @@ class _TableFormatter:
         wide_tail = tail8 is not None and 8 - T <= iw
         rec = np.dtype({"names": ["h", "t"], "formats": [head.dtype, tail.dtype], "offsets": [0, iw], "itemsize": W})
         n = F * C * W
-        if self._out.get(slot, np.empty(0, np.uint8)).size < n + 8:
-            self._out[slot] = np.empty(n + 8, np.uint8)    # + the spill of the last tail
-        buf = self._out[slot]
+        if self._out.size < n + 8:
+            self._out = np.empty(n + 8, np.uint8)        # + the spill of the last tail
+        buf = self._out
         out = buf[:n].reshape(F, C * W)
         recs = out.view(rec)                          # (F, C)
         # rows in sub-blocks: the temporaries stay in cache

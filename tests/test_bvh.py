@@ -319,3 +319,14 @@ def test_local_to_channels_negative_zero_first_frame_kept_when_the_column_wraps(
     assert np.signbit(want[0, 0]) and want[0, 0] == 0
     assert want[3, 0] > 180
     assert _same_bits(bvh.local_to_channels(skel, rot, trans), want)
+
+
+def test_format_table_huge_values_fail_as_the_plain_path():
+    # max |v| * 10^d overflowing to inf must not crash the width logic
+    for v in ([[1e305, 1.0]], [[-1.7e308]]):
+        v = np.array(v)
+        with pytest.raises(Exception) as fast:
+            bvh.format_table(v, 4)
+        with pytest.raises(Exception) as plain:
+            bvh._format_table_plain(v, 4)
+        assert type(fast.value) is type(plain.value)
