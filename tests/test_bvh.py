@@ -321,6 +321,7 @@ def test_local_to_channels_negative_zero_first_frame_kept_when_the_column_wraps(
     assert _same_bits(bvh.local_to_channels(skel, rot, trans), want)
 
 
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")    # the plain path's overflowing cast
 def test_format_table_huge_values_fail_as_the_plain_path():
     # max |v| * 10^d overflowing to inf must not crash the width logic
     for v in ([[1e305, 1.0]], [[-1.7e308]]):
