@@ -207,7 +207,24 @@ def channels_to_local(skel: Skeleton, data: np.ndarray):
 
 
 def local_to_channels(skel: Skeleton, rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
-    """Local rotations/translations -> (F, C) channel values (degrees, units)."""
+    """Local rotations/translations -> (F, C) channel values (degrees, units).
+
+    Rotations become Euler angles in each joint's channel order, unwrapped
+    along the frames (no +-180 jumps). Computed block by block (see
+    `_ChannelStream`); the numbers are bit for bit those of the plain
+    per-joint `quat.to_euler` + `np.unwrap` formulation (`_local_to_channels_plain`)."""
+    cs = _ChannelStream.make(skel, rot, trans)
+    if cs is None:
+        return _local_to_channels_plain(skel, rot, trans)
+    out = np.empty((cs.frames, cs.nch))
+    for a in range(0, cs.frames, _EULER_BLOCK):
+        b = min(cs.frames, a + _EULER_BLOCK)
+        cs.fill(a, b, out[a:b])
+    return out
+
+
+def _local_to_channels_plain(skel: Skeleton, rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
+    """The reference formulation (and the path for anything but float64 input)."""
     F = rot.shape[0]
     cols = []
     for j in range(skel.n):
@@ -233,6 +250,190 @@ def local_to_channels(skel: Skeleton, rot: np.ndarray, trans: np.ndarray) -> np.
 
 def _unwrap_deg(e: np.ndarray) -> np.ndarray:
     return np.degrees(np.unwrap(np.radians(e), axis=0))
+
+
+# Frames per block of the Euler conversion (the working set stays in cache).
+_EULER_BLOCK = 4000
+# Values per sub-block of the table formatter (likewise).
+_FORMAT_ROWS = 1 << 15
+_PI = np.pi
+_TWO_PI = 2 * np.pi
+
+
+def _mat_elem_into(w, v, a: int, b: int, negate: bool = False) -> np.ndarray:
+    """m[a, b] of the rotation matrix, the same float operations as
+    quat._mat_elem (so the same bits), optionally negated (exact)."""
+    if a == b:
+        o1, o2 = [v[i] for i in range(3) if i != a]
+        t = o1 * o1
+        t += o2 * o2
+        t *= 2.0
+        np.subtract(1.0, t, out=t)
+    else:
+        c = 3 - a - b
+        t = v[a] * v[b]
+        u = w * v[c]
+        if (b - a) % 3 == 1:
+            t -= u
+        else:
+            t += u
+        t *= 2.0
+    if negate:
+        np.negative(t, out=t)
+    return t
+
+
+def _euler_block(q: np.ndarray, order: str, out: np.ndarray) -> None:
+    """Euler angles (radians) of quaternions q (..., 4) into out (..., 3):
+    quat.to_euler's formulas, elementwise the same operations, without the
+    full matrix and with the gimbal-lock branch only where it is taken."""
+    i, j, k = ("XYZ".index(c) for c in order)
+    pos = (j - i) % 3 == 1                   # sign of the permutation
+    w, v = q[..., 0], (q[..., 1], q[..., 2], q[..., 3])
+    sb = _mat_elem_into(w, v, i, k, negate=not pos)
+    np.clip(sb, -1.0, 1.0, out=sb)
+    out[..., 1] = np.arcsin(sb)
+    out[..., 0] = np.arctan2(_mat_elem_into(w, v, j, k, negate=pos), _mat_elem_into(w, v, k, k))
+    out[..., 2] = np.arctan2(_mat_elem_into(w, v, i, j, negate=pos), _mat_elem_into(w, v, i, i))
+    np.abs(sb, out=sb)
+    lock = sb > 1.0 - 1e-10
+    nlock = np.count_nonzero(lock)
+    if nlock * 8 > lock.size:
+        # mostly locked (a rig held at +-90 degrees): whole arrays, as quat.to_euler
+        a_l = np.arctan2(_mat_elem_into(w, v, k, j, negate=not pos), _mat_elem_into(w, v, j, j))
+        np.copyto(out[..., 0], a_l, where=lock)
+        np.copyto(out[..., 2], 0.0, where=lock)
+    elif nlock:
+        ql = q[lock]
+        wl, vl = ql[:, 0], (ql[:, 1], ql[:, 2], ql[:, 3])
+        ol = out[lock]
+        ol[:, 0] = np.arctan2(_mat_elem_into(wl, vl, k, j, negate=not pos), _mat_elem_into(wl, vl, j, j))
+        ol[:, 2] = 0.0
+        out[lock] = ol
+
+
+class _ChannelStream:
+    """Channel values of consecutive frame blocks, with the unwrap state
+    (last wrapped angles, the running 2 pi correction) carried between
+    blocks, so that any blocking gives the numbers of one np.unwrap over
+    the whole take."""
+
+    @classmethod
+    def make(cls, skel: Skeleton, rot: np.ndarray, trans: np.ndarray):
+        """The stream, or None when only the plain formulation applies
+        (input not float64, channels that are neither rotation nor position).
+        Raises DataError for a joint that cannot be written, like the plain path."""
+        plan = []                        # (order, joints, columns (G, 3))
+        pos = []                         # (column, joint, axis)
+        col = 0
+        plain = False
+        for j in range(skel.n):
+            ch = skel.channels[j]
+            raxes = "".join(c[0].upper() for c in ch if c.lower().endswith("rotation"))
+            if raxes and len(raxes) != 3:
+                raise DataError(f"joint {skel.names[j]}: {len(raxes)} rotation channels are not supported for output")
+            rcols = []
+            for c in ch:
+                cl = c.lower()
+                if cl.endswith("position"):
+                    pos.append((col, j, "xyz".index(cl[0])))
+                else:
+                    rcols.append(col)
+                col += 1
+            if len(rcols) != len(raxes) or any(a not in "XYZ" for a in raxes):
+                plain = True
+            if raxes:
+                for g in plan:
+                    if g[0] == raxes:
+                        g[1].append(j)
+                        g[2].append(rcols)
+                        break
+                else:
+                    plan.append((raxes, [j], [rcols]))
+        rot = np.asarray(rot)
+        trans = np.asarray(trans)
+        if (plain or rot.dtype != np.float64 or trans.dtype != np.float64
+                or rot.shape != (rot.shape[0], skel.n, 4) or trans.shape != (rot.shape[0], skel.n, 3)):
+            return None                  # (the plain path also gives the errors of odd shapes)
+        return cls(rot, trans, col, plan, pos)
+
+    def __init__(self, rot, trans, nch, plan, pos):
+        self.rot, self.trans = rot, trans
+        self.frames, self.nch = rot.shape[0], nch
+        self.groups = []
+        for order, joints, cols in plan:
+            joints = np.array(joints)
+            cols = np.array(cols).reshape(-1)
+            jsel = slice(joints[0], joints[-1] + 1) if np.all(np.diff(joints) == 1) else joints
+            csel = slice(cols[0], cols[-1] + 1) if np.all(np.diff(cols) == 1) else cols
+            K = cols.size
+            # prev: the last wrapped angles of the block before; carry: the
+            # correction summed so far (np.unwrap's cumsum, sequential)
+            self.groups.append({"order": order, "jsel": jsel, "csel": csel, "K": K,
+                                "prev": None, "carry": np.zeros(K)})
+        self.pos = pos
+        self.next = 0
+
+    def fill(self, a: int, b: int, out: np.ndarray) -> None:
+        """Channel values of frames a..b-1 into out (b - a, C); blocks in order."""
+        if a != self.next:
+            raise ValueError("channel blocks must come in order")
+        self.next = b
+        n = b - a
+        for c, j, ax in self.pos:
+            out[:, c] = self.trans[a:b, j, ax]
+        for g in self.groups:
+            q = self.rot[a:b, g["jsel"]]
+            e = np.empty(q.shape[:-1] + (3,))
+            _euler_block(q, g["order"], e)
+            r = e.reshape(n, g["K"])
+            # the plain path: degrees, then radians again for np.unwrap
+            np.degrees(r, out=r)
+            np.radians(r, out=r)
+            self._unwrap(g, r)
+            np.degrees(r, out=r)
+            out[:, g["csel"]] = r
+
+    @staticmethod
+    def _unwrap(g: dict, r: np.ndarray) -> None:
+        """np.unwrap(axis=0) in place, continued from the previous block."""
+        n = r.shape[0]
+        prev = g["prev"]
+        if n == 0:
+            return
+        if prev is None:
+            dd = np.empty_like(r)
+            dd[0] = 0.0
+            np.subtract(r[1:], r[:-1], out=dd[1:])
+        else:
+            dd = np.empty_like(r)
+            np.subtract(r[0], prev, out=dd[0])
+            np.subtract(r[1:], r[:-1], out=dd[1:])
+        g["prev"] = r[-1].copy()
+        # np.unwrap leaves a step alone when |step| < pi; NaN steps are corrected (to NaN)
+        big = ~(np.abs(dd) < _PI)
+        carry = g["carry"]
+        first = 0 if prev is not None else 1        # np.unwrap leaves the take's first frame alone
+        jumps = np.flatnonzero(big.any(axis=0))
+        if jumps.size:
+            # columns with a step >= pi here: np.unwrap's own operations on
+            # those steps, its running sum continued from the carry
+            d = dd[:, jumps]
+            bs = big[:, jumps]
+            ph = np.zeros_like(d)
+            dv = d[bs]
+            ddmod = np.mod(dv - (-_PI), _TWO_PI) + (-_PI)
+            np.copyto(ddmod, _PI, where=(ddmod == -_PI) & (dv > 0))
+            ph[bs] = ddmod - dv
+            ph[0] += carry[jumps]
+            np.cumsum(ph, axis=0, out=ph)
+            rj = r[first:, jumps] + ph[first:]
+        # elsewhere the correction is the carry, constant over the block
+        # (0.0 mostly: + 0.0 turns -0.0 into 0.0, as np.unwrap's addition does)
+        r[first:] += carry
+        if jumps.size:
+            r[first:, jumps] = rj
+            carry[jumps] = ph[-1]
 
 
 def hierarchy_text(skel: Skeleton) -> str:
@@ -298,7 +499,139 @@ def format_table(values: np.ndarray, decimals: int = 5) -> bytes:
     Fixed-point, every number right-aligned in one width (enough for the
     largest integer part of the table), a space between columns and '\n'
     after each row; digits come from lookup tables (vectorised, no per-value
-    Python). Values are rounded to `decimals` places, half away from zero."""
+    Python). Values are rounded to `decimals` places, half away from zero;
+    non-finite values are written as 0."""
+    return bytes(_TableFormatter(decimals).format(values))
+
+
+class _TableFormatter:
+    """`format_table` into reused buffers: `format(v)` returns the text of
+    the table as a uint8 array (valid until the next call) or bytes.
+
+    Every number is one fixed-width field, so the table is a (F, C) array
+    of records {head: sign and integer part, right-aligned; tail: '.',
+    the decimals and the separator}; each part is one lookup (np.take) in a
+    table of byte strings. Where the tail fits in 8 bytes and what is left
+    of them fits in the next record's head, the tails are written as
+    unaligned uint64 (a fast copy, unlike a 6-byte one) before the heads,
+    which then overwrite the spill. Same bytes as `_format_table_plain`."""
+
+    def __init__(self, decimals: int):
+        self.decimals = decimals
+        self.scale = 10 ** decimals
+        self.fast = 0 <= decimals <= 6
+        self._ws: dict = {}
+        self._tabs: dict = {}
+        self._out = np.empty(0, np.uint8)
+
+    def _buf(self, name, shape, dtype):
+        a = self._ws.get(name)
+        size = int(np.prod(shape))
+        if a is None or a.dtype != dtype or a.size < size:
+            a = self._ws[name] = np.empty(max(size, 1), dtype)
+        return a[:size].reshape(shape)
+
+    def _tables(self, digits: int):
+        if digits not in self._tabs:
+            d = self.decimals
+            frac, signed = _digit_tables(d, digits + 1)
+            head = np.ascontiguousarray(signed).view(f"V{digits + 1}").reshape(-1)
+            if d:
+                t = np.empty((10 ** d, d + 2), np.uint8)
+                t[:, 0] = ord(".")
+                t[:, 1:-1] = frac
+            else:
+                t = np.empty((1, 1), np.uint8)
+            t[:, -1] = ord(" ")
+            t8 = np.zeros((t.shape[0], 8), np.uint8)
+            t8[:, :min(8, t.shape[1])] = t[:, :8]
+            self._tabs[digits] = (head, t.view(f"V{t.shape[1]}").reshape(-1),
+                                  t8.view(np.uint64).reshape(-1) if t.shape[1] <= 8 else None)
+        return self._tabs[digits]
+
+    def _records(self, v, recs, buf, head, tail, tail8, digits, iw, W):
+        """The records of rows v into recs (the same rows of the text; buf is
+        the text from their start on, for the uint64 tail view)."""
+        F, C = v.shape
+        scale = self.scale
+        # rounded |v| * 10^d (exact integers in float64), as the plain path
+        iv = self._buf("iv", (F, C), np.float64)
+        np.abs(v, out=iv)
+        iv *= scale
+        iv += 0.5
+        np.floor(iv, out=iv)
+        neg = self._buf("neg", (F, C), np.bool_)
+        np.less(v, 0, out=neg)
+        pos = self._buf("pos", (F, C), np.bool_)
+        np.greater(iv, 0, out=pos)
+        neg &= pos                                     # no '-0.0000'
+        # integer part: iv < 2^53 and scale <= 10^6 so the float quotient floors exactly
+        ip = self._buf("ip", (F, C), np.float64)
+        np.divide(iv, scale, out=ip)
+        np.floor(ip, out=ip)
+        fr = self._buf("fr", (F, C), np.float64)
+        np.multiply(ip, scale, out=fr)
+        np.subtract(iv, fr, out=fr)                    # the decimals, exact
+        np.add(ip, 10 ** digits, out=ip, where=neg)   # the second half of the head table has the '-'
+        k = self._buf("k", (F, C), np.intp)
+        np.copyto(k, fr, casting="unsafe")
+        if tail8 is not None:
+            g = self._buf("gt8", (F, C), np.uint64)
+            np.take(tail8, k, out=g, mode="clip")
+            np.ndarray((F, C), np.uint64, buffer=buf, offset=iw, strides=(C * W, W))[...] = g
+        else:
+            g = self._buf("gt", (F, C), tail.dtype)
+            np.take(tail, k, out=g, mode="clip")
+            recs["t"] = g
+        g = self._buf("gh", (F, C), head.dtype)
+        np.copyto(k, ip, casting="unsafe")
+        np.take(head, k, out=g, mode="clip")
+        recs["h"] = g                                   # after the tails: over their spill
+
+    def format(self, values: np.ndarray):
+        v = np.asarray(values, dtype=np.float64)
+        F, C = v.shape
+        if F == 0:
+            return b""
+        if C == 0:
+            return b"\n" * F
+        if not self.fast:
+            return _format_table_plain(v, self.decimals)
+        hi, lo = float(v.max()), float(v.min())
+        if not (math.isfinite(hi) and math.isfinite(lo)):
+            v = np.where(np.isfinite(v), v, 0.0)
+            hi, lo = float(v.max()), float(v.min())
+        scale = self.scale
+        # the largest rounded magnitude is the rounding of the largest |v|
+        top = max(hi, -lo) * scale + 0.5
+        if not top < 10.0 ** (6 + self.decimals):
+            return _format_table_plain(v, self.decimals)   # wide numbers (or too large): rare
+        digits = max(1, len(str(math.floor(top) // scale)))
+        head, tail, tail8 = self._tables(digits)
+        iw = digits + 1
+        T = tail.dtype.itemsize
+        W = iw + T
+        wide_tail = tail8 is not None and 8 - T <= iw
+        rec = np.dtype({"names": ["h", "t"], "formats": [head.dtype, tail.dtype], "offsets": [0, iw], "itemsize": W})
+        n = F * C * W
+        if self._out.size < n + 8:
+            self._out = np.empty(n + 8, np.uint8)        # + the spill of the last tail
+        buf = self._out
+        out = buf[:n].reshape(F, C * W)
+        recs = out.view(rec)                          # (F, C)
+        # rows in sub-blocks: the temporaries stay in cache
+        R = max(1, _FORMAT_ROWS // C)
+        for r0 in range(0, F, R):
+            r1 = min(F, r0 + R)
+            self._records(v[r0:r1], recs[r0:r1], buf[r0 * C * W:], head, tail, tail8 if wide_tail else None, digits, iw, W)
+        out[:, -1] = ord("\n")
+        return out.reshape(-1)
+
+
+def _format_table_plain(values: np.ndarray, decimals: int = 5) -> bytes:
+    """The reference formulation of `format_table` (and the path for the
+    rare tables it does not take: integer parts over 6 digits, more than 6
+    decimals)."""
     v = np.asarray(values, dtype=np.float64)
     F, C = v.shape
     if F == 0:
@@ -345,15 +678,48 @@ def dumps_header(skel: Skeleton, frames: int, frame_time: float) -> bytes:
 def write(path: str, motion: Motion, decimals: int = 4, force: bool = True) -> None:
     """Write a Motion as BVH (atomically; '-' is stdout)."""
     from .fileio import atomic_output
-    data = local_to_channels(motion.skeleton, motion.rotations, motion.translations)
+    skel = motion.skeleton
+    cs = _ChannelStream.make(skel, motion.rotations, motion.translations)
+    if cs is None:
+        data = _local_to_channels_plain(skel, motion.rotations, motion.translations)
+        with atomic_output(path, force=force) as f:
+            write_to(f, skel, data, motion.frame_time, decimals)
+        return
+    # the channel values computed block by block (in a reused buffer), each
+    # block written as soon as formatted: the (F, C) table never exists whole
+    buf = np.empty((min(_WRITE_CHUNK, cs.frames), cs.nch))
+
+    def block(a, b):
+        v = buf[:b - a]
+        for s in range(a, b, _EULER_BLOCK):
+            e = min(b, s + _EULER_BLOCK)
+            cs.fill(s, e, v[s - a:e - a])
+        return v
+
     with atomic_output(path, force=force) as f:
-        write_to(f, motion.skeleton, data, motion.frame_time, decimals)
+        _write_blocks(f, skel, cs.frames, motion.frame_time, decimals, _WRITE_CHUNK, block)
 
 
 def write_to(f, skel: Skeleton, data: np.ndarray, frame_time: float, decimals: int = 4, chunk: int = 20000):
-    f.write(dumps_header(skel, data.shape[0], frame_time))
-    for a in range(0, data.shape[0], chunk):
-        f.write(format_table(data[a:a + chunk], decimals))
+    """The BVH text of `data` (F, C channel values) to the binary file f.
+    Numbers are right-aligned to the widest of each `chunk` frames. The
+    frame blocks are handed to f.write as views of a reused buffer: f must
+    consume them in the call (files, pipes and BytesIO do)."""
+    data = np.asarray(data)
+    _write_blocks(f, skel, data.shape[0], frame_time, decimals, chunk, lambda a, b: data[a:b])
+
+
+# Frames per formatted (and written) block in `write`; the column width
+# follows the widest number of each block, so this is part of the output.
+_WRITE_CHUNK = 20000
+
+
+def _write_blocks(f, skel, frames, frame_time, decimals, chunk, block):
+    f.write(dumps_header(skel, frames, frame_time))
+    fmt = _TableFormatter(decimals)
+    for a in range(0, frames, chunk):
+        text = fmt.format(block(a, min(frames, a + chunk)))
+        f.write(text if isinstance(text, bytes) else memoryview(text))
 
 
 def guess_units_m(skel: Skeleton) -> float:
