@@ -740,6 +740,12 @@ def _bend_chain(sk, top, bottom, D_top, D_bottom, grot_T, gpos_T, kin, target, i
     kin.set_chain(chain, g)
 
 
+def _about_axis(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rotations (F, 4) by angles (F,) about one unit axis (3,)."""
+    h = 0.5 * angle
+    return np.concatenate([np.cos(h)[:, None], np.sin(h)[:, None] * axis], axis=1)
+
+
 def _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_chest, sgn):
     """Lift the clavicle when the hand rises above the shoulder (up to 30 deg)
     and swing it forward when the hand crosses the body or reaches forward
@@ -757,8 +763,8 @@ def _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_chest, sg
     # rotation: lift about the forward axis, protraction about the vertical axis
     ax_lift = np.array([0.0, 0.0, sgn])    # lifts +X (left) side upwards for the left clavicle
     ax_prot = np.array([0.0, -sgn, 0.0])   # swings it forwards
-    qz = Q.from_axis_angle(np.broadcast_to(ax_lift, base.shape), np.minimum(elev, np.radians(30)))
-    qy = Q.from_axis_angle(np.broadcast_to(ax_prot, base.shape), np.minimum(prot, np.radians(25)))
+    qz = _about_axis(ax_lift, np.minimum(elev, np.radians(30)))
+    qy = _about_axis(ax_prot, np.minimum(prot, np.radians(25)))
     Dl = Q.mul(D_chest, Q.mul(qy, qz))
     set_global(cl, Q.mul(Dl, grot_T[cl]))
 
@@ -886,7 +892,10 @@ def _keep_above_floor(character, side, g_foot, p_ankle, gpos_T, grot_T):
         if toe in sk.end_sites:
             pts.append(gpos_T[toe] - gpos_T[foot] + Q.rotate(grot_T[toe], sk.end_sites[toe] * sk.units_m))
     D = Q.mul(g_foot, Q.conj(grot_T[foot]))
-    low = np.min([p_ankle[:, 1] + Q.rotate(D, v)[:, 1] for v in pts], axis=0)
+    # the heights of all the points at once: row 1 of D's rotation matrix times each point
+    w, x, y, z = D[:, 0], D[:, 1], D[:, 2], D[:, 3]
+    row_y = np.stack([2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)], axis=-1)
+    low = p_ankle[:, 1] + np.min(row_y @ np.array(pts, dtype=float).T, axis=-1)
     # the world floor is at 0 (the character's floor was moved there by the calibration)
     lift = np.maximum(-low - FLOOR_TOLERANCE_M, 0.0)
     out = p_ankle.copy()
