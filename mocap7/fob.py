@@ -30,6 +30,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 RECORD_BYTES = 15       # POSITION/QUATERNION (14) + group-mode address byte
 DATA_BYTES = 14
@@ -98,6 +99,15 @@ def decode_words(b: np.ndarray) -> np.ndarray:
     b = np.asarray(b, dtype=np.int32)
     raw = ((b[..., 1::2] & 0x7F) << 9) | ((b[..., 0::2] & 0x7F) << 2)
     return np.where(raw & 0x8000, raw - 0x10000, raw)
+
+
+def _words16(b: np.ndarray) -> np.ndarray:
+    """Records' data bytes (N, 14) uint8 -> words (N, 7) int16 (phase bit ignored).
+
+    The same values as `decode_words`, read two bytes at a time (low first).
+    """
+    v = np.ascontiguousarray(b).view("<u2")
+    return (((v & 0x7F00) << 1) | ((v & 0x007F) << 2)).view(np.int16)
 
 
 def _quantize(v: np.ndarray, scale: float) -> np.ndarray:
@@ -221,19 +231,31 @@ class Decoder:
             return self._pending.start
         return self._buf_off
 
-    def _count_discards(self, keep: np.ndarray) -> None:
-        """keep: bool per decided byte (True = part of an accepted record)."""
-        n = keep.size
-        if n == 0:
+    def _count_discards(self, acc: np.ndarray, decided: int) -> None:
+        """Discard counters for the `decided` bytes at the head of the buffer.
+
+        acc : sorted starts of the accepted records in them (they never
+        overlap); every other decided byte is discarded, and each maximal run
+        of discarded bytes is one resync (a run may go on from the last feed).
+        """
+        if decided == 0:
             return
-        disc = ~keep
-        self.counters["bytes_discarded"] += int(disc.sum())
-        starts = disc.copy()
-        starts[1:] &= keep[:-1]
-        if self._in_discard:
-            starts[0] = False
-        self.counters["resyncs"] += int(starts.sum())
-        self._in_discard = bool(disc[-1])
+        c = self.counters
+        if acc.size == 0:
+            c["bytes_discarded"] += decided
+            c["resyncs"] += 0 if self._in_discard else 1
+            self._in_discard = True
+            return
+        gaps = np.empty(acc.size + 1, dtype=np.int64)   # discarded bytes before each record, and after the last
+        gaps[0] = acc[0]
+        gaps[1:-1] = np.diff(acc) - RECORD_BYTES
+        gaps[-1] = decided - int(acc[-1]) - RECORD_BYTES
+        c["bytes_discarded"] += decided - RECORD_BYTES * int(acc.size)
+        runs = int(np.count_nonzero(gaps))
+        if self._in_discard and gaps[0] > 0:
+            runs -= 1                                     # the run goes on from the last feed
+        c["resyncs"] += runs
+        self._in_discard = bool(gaps[-1] > 0)
 
     def feed(self, data: bytes) -> FrameBatch:
         """Decode `data` (continuing the stream); return the frames it finished."""
@@ -242,7 +264,7 @@ class Decoder:
         base = self._buf_off
         b = np.frombuffer(buf, dtype=np.uint8)
         n = b.size
-        starts = np.flatnonzero(b & 0x80)
+        starts = np.flatnonzero(b >= 0x80)
         # the last candidate stays undecided while its record is incomplete
         # and no later phase bit has already condemned it
         undecided_from = n
@@ -250,61 +272,65 @@ class Decoder:
             undecided_from = int(starts[-1])
             starts = starts[:-1]
         nxt = np.append(starts[1:], undecided_from)
-        ok = (nxt - starts) >= RECORD_BYTES
-        cand = starts[ok]
-        addr = b[cand + DATA_BYTES].astype(np.int64)
+        cand = starts[(nxt - starts) >= RECORD_BYTES]
+        addr = b[cand + DATA_BYTES]
         col = self._col[addr]
         good = col >= 0
         acc = cand[good]
-        col = col[good]
-        addr = addr[good]
         self.counters["rejected_records"] += int(starts.size - acc.size)
         self.counters["records"] += int(acc.size)
-        keep = np.zeros(undecided_from, dtype=bool)
-        if acc.size:
-            cover = np.zeros(undecided_from + 1, dtype=np.int8)
-            cover[acc] = 1                          # accepted records never overlap
-            cover[acc + RECORD_BYTES] -= 1
-            keep = np.cumsum(cover[:-1], dtype=np.int8) > 0
-        self._count_discards(keep)
+        self._count_discards(acc, undecided_from)
         self._buf = buf[undecided_from:]
         self._buf_off = base + undecided_from
-        return self._assemble(b, acc, col, addr, base)
+        return self._assemble(b, acc, col[good], addr[good].astype(np.int64), base)
 
     def _assemble(self, b, acc, col, addr, base) -> FrameBatch:
+        """Frames from the accepted records (starts `acc` in `b`, stream offset `base` of b[0])."""
         S = self.birds
         pend = self._pending
-        if acc.size == 0:
+        N = acc.size
+        if N == 0:
             return FrameBatch.empty(S)
-        p = np.empty((acc.size, 3))
-        q = np.empty((acc.size, 4))
-        step = 1 << 18                   # bounded temporaries for huge feeds
-        for a in range(0, acc.size, step):
-            idx = acc[a:a + step, None] + np.arange(DATA_BYTES)[None, :]
-            words = decode_words(b[idx])
-            p[a:a + step] = words[:, :3] * (self.full_scale_in / 32768.0)
-            q[a:a + step] = words[:, 3:] * (1.0 / 32768.0)
+        words = _words16(sliding_window_view(b, DATA_BYTES)[acc])
         prev = np.empty_like(addr)
         prev[1:] = addr[:-1]
         prev[0] = pend.last_addr if pend is not None else 1 << 20
         new = addr <= prev
-        g = np.cumsum(new)              # 0 = continues the pending frame
+        g = np.cumsum(new)              # frame of each record; 0 = continues the pending frame
         nf = int(g[-1]) + 1
-        pos = np.full((nf, S, 3), np.nan)
-        qq = np.full((nf, S, 4), np.nan)
-        val = np.zeros((nf, S), dtype=bool)
+        slot = g * S + col              # strictly increasing (addresses rise within a frame)
+        pos = np.empty((nf * S, 3))
+        qq = np.empty((nf * S, 4))
+        val = np.zeros(nf * S, dtype=bool)
+        lo, hi = int(slot[0]), int(slot[-1]) + 1
+        if hi - lo == N:                # no bird missing between the first and last record
+            np.multiply(words[:, :3], self.full_scale_in / 32768.0, out=pos[lo:hi], dtype=np.float64)
+            np.multiply(words[:, 3:], 1.0 / 32768.0, out=qq[lo:hi], dtype=np.float64)
+            val[lo:hi] = True
+            for a in (pos, qq):
+                a[:lo] = np.nan
+                a[hi:] = np.nan
+        else:
+            val[slot] = True
+            pos[~val] = np.nan
+            qq[~val] = np.nan
+            pos[slot] = words[:, :3] * (self.full_scale_in / 32768.0)
+            qq[slot] = words[:, 3:] * (1.0 / 32768.0)
+        pos = pos.reshape(nf, S, 3)
+        qq = qq.reshape(nf, S, 4)
+        val = val.reshape(nf, S)
         start = np.zeros(nf, dtype=np.int64)
         end = np.zeros(nf, dtype=np.int64)
-        if pend is not None:
-            pos[0], qq[0], val[0] = pend.pos, pend.q, pend.valid
+        if pend is not None:            # its birds all come before the records that continue it
+            m = pend.valid
+            pos[0][m] = pend.pos[m]
+            qq[0][m] = pend.q[m]
+            val[0] |= m
             start[0], end[0] = pend.start, pend.end
-        pos[g, col] = p
-        qq[g, col] = q
-        val[g, col] = True
         gs = np.flatnonzero(new)                      # first record of each new group
         if not new[0]:
             gs = np.concatenate([[0], gs])            # group 0 continues the pending frame
-        last = np.append(gs[1:] - 1, acc.size - 1)
+        last = np.append(gs[1:] - 1, N - 1)
         start[g[gs]] = acc[gs] + base
         if not new[0]:
             start[0] = pend.start
@@ -332,7 +358,7 @@ class Decoder:
         """End of stream: emit the pending partial frame; leftover bytes are discarded."""
         if self._buf:
             self.counters["rejected_records"] += 1
-            self._count_discards(np.zeros(len(self._buf), dtype=bool))
+            self._count_discards(np.empty(0, dtype=np.int64), len(self._buf))
             self._buf_off += len(self._buf)
             self._buf = b""
         pend, self._pending = self._pending, None
