@@ -51,6 +51,9 @@ MAX_RECORD = 64 << 20
 MARKER_KINDS = ("calibration", "note", "gap", "reconnect")
 QUAT_CONVENTIONS = ("conjugate-scalar-first", "scalar-first")
 SYNC_INTERVAL_S = 0.5
+READ_AHEAD = 4 << 20     # bytes of the file parsed at once (vectorised) by the reader
+_IS_TAG = np.zeros(256, dtype=bool)
+_IS_TAG[[t[0] for t in _TAGS]] = True
 
 _DEVICE_KEYS = ("model", "model_id", "port", "baud", "birds", "addresses", "sites",
                 "record_format", "record_bytes", "full_scale_in", "hemisphere",
@@ -307,6 +310,125 @@ def _chmod_default(path) -> None:
 
 
 # ---------------------------------------------------------------- reader
+def _u32_at(b: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Little-endian u32 at each offset `at` of the byte array `b`, as int64."""
+    v = b[at].astype(np.int64)
+    for k in (1, 2, 3):
+        v |= b[at + k].astype(np.int64) << (8 * k)
+    return v
+
+
+def _record_chain(b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The records that follow each other from b[0] and lie wholly in `b`.
+
+    Returns (offsets, payload lengths) of the chain, checked like
+    `_Scanner.next` does (a known tag, length <= MAX_RECORD, complete) except
+    for the checksum. Runs of records of one length (a steady rate) are
+    checked at their predicted offsets; when the runs are short (chunks of
+    varying sizes), `_record_links` follows the rest of the chain.
+    """
+    offs, lens = [], []
+    p = records = 0
+    while p < b.size:
+        if len(offs) > 8 and records < 32 * len(offs):
+            o, n = _record_links(b[p:])
+            offs.append(o + p)
+            lens.append(n)
+            break
+        k, n0 = _same_length_run(b[p:])
+        if k == 0:
+            break
+        step = _PRE.size + n0 + _CRC.size
+        offs.append(p + np.arange(k, dtype=np.int64) * step)
+        lens.append(np.full(k, n0, dtype=np.int64))
+        p += k * step
+        records += k
+    if not offs:
+        return np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64)
+    return np.concatenate(offs), np.concatenate(lens)
+
+
+def _same_length_run(b: np.ndarray) -> tuple[int, int]:
+    """(k, n): b starts with k whole records of payload length n, back to back."""
+    if b.size < _PRE.size + _CRC.size or not _IS_TAG[b[0]]:
+        return 0, 0
+    n = int(_u32_at(b, np.ones(1, np.int64))[0])
+    step = _PRE.size + n + _CRC.size
+    if n > MAX_RECORD or step > b.size:
+        return 0, n
+    slots = b.size // step
+    for k in sorted({min(slots, 64), slots}):      # a short look first
+        at = np.arange(k, dtype=np.int64) * step
+        same = _IS_TAG[b[at]] & (_u32_at(b, at + 1) == n)
+        if not same.all():
+            return int(np.argmin(same)), n
+    return slots, n
+
+
+def _record_links(b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`_record_chain` for records of any lengths.
+
+    Every byte holding a tag value is a candidate record start; the chain
+    from b[0] is found by pointer doubling over the candidates' successors,
+    so no Python loop runs per record.
+    """
+    m = b.size
+    none = np.empty(0, dtype=np.int64)
+    cand = np.flatnonzero(_IS_TAG[b[:max(0, m - _PRE.size - _CRC.size + 1)]])
+    if cand.size == 0 or cand[0] != 0:
+        return none, none
+    n = _u32_at(b, cand + 1)
+    nxt = cand + _PRE.size + n + _CRC.size
+    whole = (n <= MAX_RECORD) & (nxt <= m)
+    K = cand.size                                  # the sentinel: "the chain stops here"
+    j = np.searchsorted(cand, nxt)
+    linked = whole & (j < K)
+    linked[linked] = cand[j[linked]] == nxt[linked]
+    jump = np.append(np.where(linked, j, K), K)    # successor, then 2, 4, ... steps ahead
+    chain = np.zeros(1, dtype=np.int64)            # chain[i] = the i-th record's candidate
+    while chain[-1] != K:
+        chain = np.concatenate([chain, jump[chain]])
+        jump = jump[jump]
+    chain = chain[:int(np.argmax(chain == K))]
+    if not whole[chain[-1]]:
+        chain = chain[:-1]                          # the last one is cut by the end of `b`
+    return cand[chain], n[chain]
+
+
+class _Run:
+    """Consecutive complete, checksum-valid records in a byte buffer.
+
+    b : the buffer (uint8); offs, lens : each record's offset in `b` and
+    payload length; tags : each record's tag byte; pos : the file offset of b[0].
+    """
+
+    def __init__(self, b: np.ndarray, offs: np.ndarray, lens: np.ndarray, pos: int):
+        self.b, self.offs, self.lens, self.pos = b, offs, lens, pos
+        self.tags = b[offs]
+
+    def __len__(self) -> int:
+        return int(self.offs.size)
+
+    def end_pos(self, i: int) -> int:
+        """File offset just past record i."""
+        return self.pos + int(self.offs[i] + self.lens[i]) + _PRE.size + _CRC.size
+
+    def payload(self, i: int) -> bytes:
+        a = int(self.offs[i]) + _PRE.size
+        return self.b[a:a + int(self.lens[i])].tobytes()
+
+    def data(self, a: int, z: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Records a..z-1, all data chunks of >= 8 bytes: (stamps, byte counts, the bytes)."""
+        offs, lens = self.offs[a:z], self.lens[a:z]
+        at = offs + _PRE.size
+        t = self.b[at[:, None] + np.arange(8)].view("<f8")[:, 0].astype(np.float64)
+        lo, hi = int(offs[0]), int(offs[-1] + lens[-1]) + _PRE.size + _CRC.size
+        keep = np.ones(hi - lo, dtype=bool)         # the records are back to back
+        keep[(offs - lo)[:, None] + np.arange(_PRE.size + 8)] = False
+        keep[(offs - lo + _PRE.size + lens)[:, None] + np.arange(_CRC.size)] = False
+        return t, lens - 8, self.b[lo:hi][keep]
+
+
 class _Scanner:
     """Reads records of a log one by one from a binary stream, bounded memory.
 
@@ -407,6 +529,31 @@ class _Scanner:
             raise DataError(f"{self.where}: garbled log header (bad JSON)") from None
         return validate_header(h, self.where)
 
+    def run(self) -> "_Run | None":
+        """The complete, checksum-valid records from here on in the next
+        READ_AHEAD bytes, all at once (the same records `next` would return);
+        None when the next record needs `next` (cut short, bad, or bigger
+        than the read-ahead)."""
+        self._fill(READ_AHEAD)
+        b = np.frombuffer(self.buf, dtype=np.uint8)[self.off:]
+        offs, lens = _record_chain(b)
+        if offs.size == 0:
+            return None
+        ends = offs + _PRE.size + lens
+        buf, o, crc = self.buf, self.off, zlib.crc32
+        got = np.array([crc(buf[a:z]) for a, z in zip((offs + o).tolist(), (ends + o).tolist())],
+                       dtype=np.int64)
+        bad = np.flatnonzero(got != _u32_at(b, ends))
+        if bad.size:
+            offs, lens = offs[:bad[0]], lens[:bad[0]]   # `next` tells a torn tail from a garbled middle
+            if offs.size == 0:
+                return None
+        r = _Run(b, offs, lens, self.pos)
+        used = int(offs[-1] + lens[-1]) + _PRE.size + _CRC.size
+        self.off += used
+        self.pos += used
+        return r
+
     def next(self, header: bool = False):
         """(tag, payload) of the next complete record, or None at the end / torn tail."""
         if not self._fill(_PRE.size):
@@ -495,7 +642,13 @@ def read_raw(path: str) -> tuple[dict, bytes]:
 
 
 class _Assembler:
-    """Turns log records into SensorStreams blocks (decoder + host timing)."""
+    """Turns log records into SensorStreams blocks (decoder + host timing).
+
+    Data is decoded as it comes (`chunks`); the frames are kept, already in
+    the stream's units, until `block` makes them a SensorStreams. The chunk
+    table (stream offset just past each chunk, its stamp) keeps only the
+    chunks a future frame can end in, and the one before them.
+    """
 
     def __init__(self, header: dict, conjugate):
         dev = header["device"]
@@ -507,9 +660,12 @@ class _Assembler:
         self.dec = fob.Decoder(self.S, self.fs, dev["addresses"])
         self.byte_time = 10.0 / float(dev.get("baud") or 115200)
         self.rate = float(dev.get("rate_hz") or 0.0)
-        self.chunk_end: list[int] = []
-        self.chunk_t: list[float] = []
-        self.pending = bytearray()
+        self.chunk_end = np.empty(0, np.int64)
+        self.chunk_t = np.empty(0, np.float64)
+        self.offset = 0           # stream offset just past the last chunk
+        self.pending = 0          # stream bytes since the last block
+        self.queue: list = []     # chunks' bytes not yet decoded
+        self.parts: list[tuple] = []
         self.origin = None
         self.frames_out = 0
         self.last_t = -np.inf
@@ -518,19 +674,28 @@ class _Assembler:
         self.end = None
         self.sites = tuple(dev["sites"])
 
-    def data(self, t: float, b: bytes) -> None:
-        self.pending += b
-        self.chunk_end.append(self.dec.offset + len(self.pending))
-        self.chunk_t.append(t)
-        self.n_chunks += 1
+    def chunks(self, t: np.ndarray, sizes: np.ndarray, data) -> None:
+        """Data chunks stamped `t` (s), of `sizes` bytes, `data` their bytes
+        concatenated; queued until `feed`."""
+        ends = self.offset + np.cumsum(sizes)
+        self.chunk_end = np.concatenate([self.chunk_end, ends])
+        self.chunk_t = np.concatenate([self.chunk_t, t])
+        self.n_chunks += int(sizes.size)
+        n = len(data)
+        self.offset += n
+        self.pending += n
+        self.queue.append(data)
 
-    def decode(self, final: bool = False):
-        fb = self.dec.feed(bytes(self.pending))
-        self.pending = bytearray()
+    def feed(self, final: bool = False) -> None:
+        """Decode the queued chunks (final: and end the stream)."""
+        if self.queue:
+            q, self.queue = self.queue, []
+            self._frames(self.dec.feed(b"".join(bytes(d) for d in q) if len(q) > 1 else bytes(q[0])))
         if final:
-            fb = fob.FrameBatch.concat([fb, self.dec.flush()], self.S)
-        ce = np.asarray(self.chunk_end, np.int64)
-        ct = np.asarray(self.chunk_t, np.float64)
+            self._frames(self.dec.flush())
+
+    def _frames(self, fb: fob.FrameBatch) -> None:
+        ce, ct = self.chunk_end, self.chunk_t
         if fb.frames:
             c = np.searchsorted(ce, fb.end_offsets, side="left")
             c = np.minimum(c, ce.size - 1)
@@ -539,26 +704,40 @@ class _Assembler:
             t = np.maximum(t, prev)
             t = np.maximum.accumulate(np.maximum(t, self.last_t))
             self.last_t = float(t[-1])
-        else:
-            t = np.empty(0)
-        # forget chunks no future frame can end in
+            qd = fb.q_device
+            qs = Q.conj(qd) if self.conjugate else qd
+            self.parts.append((t, fb.pos_in * INCH, Q.normalize(qs), fb.valid.copy()))
+        # forget chunks no future frame can end in (but the one before them:
+        # a frame's time is never before the stamp of the previous chunk)
         keep = np.searchsorted(ce, self.dec.oldest_needed_offset, side="left")
-        keep = max(0, min(int(keep), ce.size - 1))
-        self.chunk_end = self.chunk_end[keep:]
-        self.chunk_t = self.chunk_t[keep:]
-        return fb, t
+        keep = max(0, min(int(keep), ce.size - 1) - 1)
+        self.chunk_end = ce[keep:]
+        self.chunk_t = ct[keep:]
 
-    def block(self, fb, t, final=False) -> SensorStreams:
+    def block(self, final=False) -> SensorStreams | None:
+        """The frames of the chunks since the last block (None if none, unless final)."""
+        self.feed(final)
+        self.pending = 0
+        parts, self.parts = self.parts, []
+        if not parts and not final:
+            return None
+        S = self.S
+        if len(parts) == 1:
+            t, pos, qs, val = parts[0]
+        elif parts:
+            t, pos, qs, val = (np.concatenate(x) for x in zip(*parts))
+        else:
+            t, pos, qs, val = np.empty(0), np.empty((0, S, 3)), np.empty((0, S, 4)), np.empty((0, S), bool)
+        del parts
         if self.origin is None and t.size:
             self.origin = float(t[0])
         if self.origin is None and final:
-            self.origin = self.chunk_t[0] if self.chunk_t else 0.0
+            # no frame in the whole take: the chunk the decoder stopped in
+            ce = self.chunk_end
+            k = min(int(np.searchsorted(ce, self.dec.oldest_needed_offset, side="left")), ce.size - 1)
+            self.origin = float(self.chunk_t[k]) if ce.size else 0.0
         org = self.origin if self.origin is not None else 0.0
         tr = t - org
-        pos = fb.pos_in * INCH
-        qd = fb.q_device
-        qs = Q.conj(qd) if self.conjugate else qd.copy()
-        qs = Q.normalize(qs)
         # markers that fall in this block (or, at the end, all that remain)
         mk = []
         rest = []
@@ -579,7 +758,7 @@ class _Assembler:
                 self.rate = float(round(1.0 / dt, 3))
         meta = dict(self.h)
         meta["log_stats"] = self.stats()
-        return SensorStreams(tr, pos, qs, fb.valid.copy(), self.sites,
+        return SensorStreams(tr, pos, qs, val, self.sites,
                              self.rate or 30.0, self.fs * INCH, mk, meta)
 
     def stats(self) -> dict:
@@ -602,38 +781,28 @@ def iter_streams(path: str, block_frames: int = 100_000, conjugate=None) -> Iter
         sc = _Scanner(f, where)
         h = sc.header()
         asm = _Assembler(h, conjugate)
-        dev = h["device"]
-        est = max(1, int(block_frames)) * fob.RECORD_BYTES * dev["birds"]
+        est = max(1, int(block_frames)) * fob.RECORD_BYTES * h["device"]["birds"]
         while True:
-            rec = sc.next()
-            if rec is None:
-                break
-            tag, payload = rec
-            if tag == TAG_DATA:
-                if len(payload) < 8:
-                    raise DataError(f"{where}: garbled log (short data chunk)")
-                (t,) = _F64.unpack_from(payload)
-                asm.data(t, payload[8:])
-                if len(asm.pending) >= est:
-                    fb, t = asm.decode()
-                    if fb.frames:
-                        yield asm.block(fb, t)
-            elif tag == TAG_MARKER:
-                try:
-                    (t,) = _F64.unpack_from(payload)
-                    m = json.loads(payload[8:].decode())
-                    asm.markers_t.append((t, str(m["kind"]), str(m.get("text", ""))))
-                except (struct.error, ValueError, KeyError, UnicodeDecodeError):
-                    raise DataError(f"{where}: garbled log (bad marker record)") from None
-            elif tag == TAG_END:
-                try:
-                    asm.end = json.loads(payload.decode())
-                except ValueError:
-                    asm.end = {}
-            elif tag == TAG_HEADER:
-                raise DataError(f"{where}: garbled log (second header at byte {sc.pos})")
-        fb, t = asm.decode(final=True)
-        blk = asm.block(fb, t, final=True)
+            run = sc.run()
+            if run is None:
+                rec = sc.next()
+                if rec is None:
+                    break
+                yield from _one_record(asm, rec[0], rec[1], sc.pos, where, est)
+                asm.feed()
+                continue
+            # data chunks go in runs; any other record (rare) one by one, in file order
+            other = np.flatnonzero((run.tags != TAG_DATA[0]) | (run.lens < 8)).tolist()
+            i = 0
+            for k in other + [len(run)]:
+                if k > i:
+                    yield from _data(asm, *run.data(i, k), est)
+                if k < len(run):
+                    yield from _one_record(asm, bytes(run.tags[k:k + 1]), run.payload(k),
+                                           run.end_pos(k), where, est)
+                i = k + 1
+            asm.feed()                       # decode as the file is read
+        blk = asm.block(final=True)
         st = blk.meta["log_stats"]
         st["torn_bytes"] = sc.torn_bytes
         st["torn_reason"] = sc.torn_reason
@@ -643,6 +812,46 @@ def iter_streams(path: str, block_frames: int = 100_000, conjugate=None) -> Iter
     finally:
         if f is not sys.stdin.buffer:
             f.close()
+
+
+def _data(asm: _Assembler, t: np.ndarray, sizes: np.ndarray, data: np.ndarray, est: int):
+    """Feed data chunks; a block ends after the chunk that brings `est` stream bytes."""
+    ends = np.cumsum(sizes)
+    a = 0
+    while a < sizes.size:
+        z = int(np.searchsorted(ends, est - asm.pending + (ends[a - 1] if a else 0), side="left"))
+        cut = z < sizes.size
+        z = min(z, sizes.size - 1) + 1
+        lo = int(ends[a - 1]) if a else 0
+        asm.chunks(t[a:z], sizes[a:z], data[lo:int(ends[z - 1])])
+        if cut:
+            blk = asm.block()
+            if blk is not None:
+                yield blk
+        a = z
+
+
+def _one_record(asm: _Assembler, tag: bytes, payload: bytes, end_pos: int, where: str, est: int):
+    """One record the vectorised path leaves alone (a marker, the end, a short or lone chunk)."""
+    if tag == TAG_DATA:
+        if len(payload) < 8:
+            raise DataError(f"{where}: garbled log (short data chunk)")
+        (t,) = _F64.unpack_from(payload)
+        yield from _data(asm, np.array([t]), np.array([len(payload) - 8]), payload[8:], est)
+    elif tag == TAG_MARKER:
+        try:
+            (t,) = _F64.unpack_from(payload)
+            m = json.loads(payload[8:].decode())
+            asm.markers_t.append((t, str(m["kind"]), str(m.get("text", ""))))
+        except (struct.error, ValueError, KeyError, UnicodeDecodeError):
+            raise DataError(f"{where}: garbled log (bad marker record)") from None
+    elif tag == TAG_END:
+        try:
+            asm.end = json.loads(payload.decode())
+        except ValueError:
+            asm.end = {}
+    elif tag == TAG_HEADER:
+        raise DataError(f"{where}: garbled log (second header at byte {end_pos})")
 
 
 def concat_streams(blocks: list[SensorStreams]) -> SensorStreams:
