@@ -26,6 +26,7 @@ import datetime as _dt
 import errno
 import json
 import os
+import stat
 import struct
 import sys
 import time
@@ -51,7 +52,7 @@ MAX_RECORD = 64 << 20
 MARKER_KINDS = ("calibration", "note", "gap", "reconnect")
 QUAT_CONVENTIONS = ("conjugate-scalar-first", "scalar-first")
 SYNC_INTERVAL_S = 0.5
-READ_AHEAD = 4 << 20     # bytes of the file parsed at once (vectorised) by the reader
+READ_AHEAD = 1 << 20     # bytes of the file parsed at once (vectorised) by the reader
 _IS_TAG = np.zeros(256, dtype=bool)
 _IS_TAG[[t[0] for t in _TAGS]] = True
 
@@ -641,11 +642,48 @@ def read_raw(path: str) -> tuple[dict, bytes]:
     return read_header(path), b"".join(r[2] for r in read_records(path) if r[0] == "data")
 
 
+class _FrameStore:
+    """The frames of one block, appended in place: t (F,), pos (F, S, 3),
+    quat (F, S, 4), valid (F, S). The arrays grow with `ndarray.resize` (a
+    realloc: large blocks are remapped, not copied; the new room is zeroed),
+    to the caller's guess of the final size, at most doubling; no view of
+    them exists until `arrays`."""
+
+    def __init__(self, S: int):
+        self.n = 0
+        self.t = np.empty(0)
+        self.pos = np.empty((0, S, 3))
+        self.quat = np.empty((0, S, 4))
+        self.valid = np.empty((0, S), dtype=bool)
+
+    def _all(self):
+        return self.t, self.pos, self.quat, self.valid
+
+    def _resize(self, cap: int) -> None:
+        for a in self._all():
+            a.resize((cap,) + a.shape[1:], refcheck=False)
+
+    def append(self, k: int, expect: int) -> slice:
+        """Room for k more frames (`expect` in all, a guess): the slice to write them to."""
+        need = self.n + k
+        if need > self.t.shape[0]:
+            self._resize(max(need, min(int(expect), 2 * need)))
+        a = self.n
+        self.n += k
+        return slice(a, a + k)
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """(t, pos, quat, valid) trimmed to the frames appended; the store is done."""
+        self._resize(self.n)
+        return self._all()
+
+
 class _Assembler:
     """Turns log records into SensorStreams blocks (decoder + host timing).
 
-    Data is decoded as it comes (`chunks`); the frames are kept, already in
-    the stream's units, until `block` makes them a SensorStreams. The chunk
+    Data is decoded as it comes (`chunks`, `feed`); the frames go, already
+    in the stream's units, into a `_FrameStore` until `block` makes them a
+    SensorStreams. The chunk
     table (stream offset just past each chunk, its stamp) keeps only the
     chunks a future frame can end in, and the one before them.
     """
@@ -664,8 +702,11 @@ class _Assembler:
         self.chunk_t = np.empty(0, np.float64)
         self.offset = 0           # stream offset just past the last chunk
         self.pending = 0          # stream bytes since the last block
+        self.budget = float("inf")  # stream bytes that end a block
+        self.file_size = 0        # of the log, when known, and how far it is read
+        self.file_pos = 0
         self.queue: list = []     # chunks' bytes not yet decoded
-        self.parts: list[tuple] = []
+        self.store = _FrameStore(self.S)
         self.origin = None
         self.frames_out = 0
         self.last_t = -np.inf
@@ -705,8 +746,12 @@ class _Assembler:
             t = np.maximum.accumulate(np.maximum(t, self.last_t))
             self.last_t = float(t[-1])
             qd = fb.q_device
-            qs = Q.conj(qd) if self.conjugate else qd
-            self.parts.append((t, fb.pos_in * INCH, Q.normalize(qs), fb.valid.copy()))
+            st = self.store
+            at = st.append(fb.frames, self._expected_frames(st.n + fb.frames))
+            st.t[at] = t
+            np.multiply(fb.pos_in, INCH, out=st.pos[at])
+            st.quat[at] = Q.normalize(Q.conj(qd) if self.conjugate else qd)
+            st.valid[at] = fb.valid
         # forget chunks no future frame can end in (but the one before them:
         # a frame's time is never before the stamp of the previous chunk)
         keep = np.searchsorted(ce, self.dec.oldest_needed_offset, side="left")
@@ -714,21 +759,22 @@ class _Assembler:
         self.chunk_end = ce[keep:]
         self.chunk_t = ct[keep:]
 
+    def _expected_frames(self, n: int) -> float:
+        """How many frames the current block will hold, having `n`: it goes
+        on to the end of the file (size known) or to the block's byte budget."""
+        left = [self.budget / max(self.pending, 1)]
+        if self.file_size:
+            left.append(self.file_size / max(self.file_pos, 1))
+        return n * 1.01 * min(left) + 64
+
     def block(self, final=False) -> SensorStreams | None:
         """The frames of the chunks since the last block (None if none, unless final)."""
         self.feed(final)
         self.pending = 0
-        parts, self.parts = self.parts, []
-        if not parts and not final:
+        if not self.store.n and not final:
             return None
-        S = self.S
-        if len(parts) == 1:
-            t, pos, qs, val = parts[0]
-        elif parts:
-            t, pos, qs, val = (np.concatenate(x) for x in zip(*parts))
-        else:
-            t, pos, qs, val = np.empty(0), np.empty((0, S, 3)), np.empty((0, S, 4)), np.empty((0, S), bool)
-        del parts
+        t, pos, qs, val = self.store.arrays()
+        self.store = _FrameStore(self.S)
         if self.origin is None and t.size:
             self.origin = float(t[0])
         if self.origin is None and final:
@@ -737,7 +783,7 @@ class _Assembler:
             k = min(int(np.searchsorted(ce, self.dec.oldest_needed_offset, side="left")), ce.size - 1)
             self.origin = float(self.chunk_t[k]) if ce.size else 0.0
         org = self.origin if self.origin is not None else 0.0
-        tr = t - org
+        tr = np.subtract(t, org, out=t)
         # markers that fall in this block (or, at the end, all that remain)
         mk = []
         rest = []
@@ -782,7 +828,10 @@ def iter_streams(path: str, block_frames: int = 100_000, conjugate=None) -> Iter
         h = sc.header()
         asm = _Assembler(h, conjugate)
         est = max(1, int(block_frames)) * fob.RECORD_BYTES * h["device"]["birds"]
+        asm.budget = est
+        asm.file_size = _file_size(f)
         while True:
+            asm.file_pos = sc.pos
             run = sc.run()
             if run is None:
                 rec = sc.next()
@@ -812,6 +861,15 @@ def iter_streams(path: str, block_frames: int = 100_000, conjugate=None) -> Iter
     finally:
         if f is not sys.stdin.buffer:
             f.close()
+
+
+def _file_size(f) -> int:
+    """Size of the file behind `f` (0 for a pipe)."""
+    try:
+        st = os.fstat(f.fileno())
+    except (OSError, AttributeError, ValueError):
+        return 0
+    return st.st_size if stat.S_ISREG(st.st_mode) else 0
 
 
 def _data(asm: _Assembler, t: np.ndarray, sizes: np.ndarray, data: np.ndarray, est: int):
