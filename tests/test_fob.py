@@ -175,3 +175,127 @@ def test_shared_capture_dropout_matches_json(shared):
 def test_bad_shapes_raise():
     with pytest.raises(ValueError, match="shape"):
         fob.encode_frames(np.zeros((2, 3)), np.zeros((2, 3, 4)))
+
+
+# ---------------------------------------------------------------- the vectorised decoder against the rules
+def _reference_decode(data: bytes, S: int = 7, addresses=None, full_scale_in: float = 144.0):
+    """The decoding rules of fob.py, one byte and one record at a time (slow, obvious)."""
+    addr_col = {a: i for i, a in enumerate(addresses or range(1, S + 1))}
+    top = max(addr_col)
+    b = data
+    n = len(b)
+    c = {"frames": 0, "complete_frames": 0, "missing_records": [0] * S, "resyncs": 0,
+         "bytes_discarded": 0, "rejected_records": 0, "records": 0, "bytes": n}
+    keep = [False] * n
+    recs = []                                     # (start, column, address)
+    starts = [i for i in range(n) if b[i] & 0x80]
+    for k, s in enumerate(starts):
+        nxt = starts[k + 1] if k + 1 < len(starts) else n
+        if nxt - s >= 15 and s + 15 <= n and b[s + 14] in addr_col:
+            recs.append((s, addr_col[b[s + 14]], b[s + 14]))
+            for i in range(s, s + 15):
+                keep[i] = True
+        else:
+            c["rejected_records"] += 1
+    c["records"] = len(recs)
+    prev_keep = True
+    for k in keep:
+        if not k:
+            c["bytes_discarded"] += 1
+            c["resyncs"] += prev_keep
+        prev_keep = k
+    frames, cur, last = [], None, None
+    for s, col, a in recs:
+        if cur is None or a <= last:
+            if cur is not None:
+                frames.append(cur)
+            cur = {}
+        raw = fob.decode_words(np.frombuffer(b[s:s + 14], np.uint8))
+        cur[col] = (raw[:3] * (full_scale_in / 32768.0), raw[3:] * (1.0 / 32768.0), s)
+        last = a
+        if a == top:
+            frames.append(cur)
+            cur = None
+    if cur is not None:
+        frames.append(cur)
+    F = len(frames)
+    pos, q = np.full((F, S, 3), np.nan), np.full((F, S, 4), np.nan)
+    valid = np.zeros((F, S), bool)
+    offs = np.zeros(F, np.int64)
+    for f, fr in enumerate(frames):
+        for col, (p_, q_, s) in fr.items():
+            pos[f, col], q[f, col], valid[f, col] = p_, q_, True
+        offs[f] = min(s for (_, _, s) in fr.values())
+    c["frames"] = F
+    c["complete_frames"] = int(valid.all(axis=1).sum())
+    c["missing_records"] = [int(m) for m in (~valid).sum(axis=0)]
+    return pos, q, valid, c, offs
+
+
+def _noisy_stream(seed, F=120, S=7, addresses=None):
+    rng = np.random.default_rng(seed)
+    pos, q = _frames(F=F, S=S, seed=seed)
+    pos[rng.random((F, S)) < 0.05] = np.nan                          # dropouts
+    b = bytearray(fob.encode_frames(pos, q, addresses=addresses))
+    for i in rng.choice(len(b), size=len(b) // 300, replace=False):  # bit errors
+        b[i] ^= 1 << int(rng.integers(8))
+    for i in sorted(rng.choice(len(b), size=len(b) // 1000, replace=False), reverse=True):
+        del b[i]                                                      # lost bytes
+    at = int(rng.integers(len(b)))
+    b[at:at] = rng.integers(0, 256, 40).astype(np.uint8).tobytes()   # a burst of noise
+    return b"\x13\x11\x01" + bytes(b) + b"\x05\x7f"                   # garbage at both ends
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_damaged_stream_fed_in_random_pieces_matches_the_record_by_record_rules(seed):
+    data = _noisy_stream(seed)
+    ref = _reference_decode(data)
+    rng = np.random.default_rng(100 + seed)
+    for pieces in (1, 3, 40, len(data) // 2):
+        cuts = np.sort(rng.choice(np.arange(1, len(data)), size=pieces - 1, replace=False))
+        d = fob.Decoder(7, 144.0)
+        out = [d.feed(p.tobytes()) for p in np.split(np.frombuffer(data, np.uint8), cuts)]
+        fb = fob.FrameBatch.concat(out + [d.flush()], 7)
+        assert d.counters == ref[3], pieces
+        assert np.array_equal(fb.valid, ref[2])
+        assert np.array_equal(fb.pos_in, ref[0], equal_nan=True)
+        assert np.array_equal(fb.q_device, ref[1], equal_nan=True)
+        assert np.array_equal(fb.byte_offsets, ref[4])
+
+
+def test_other_addresses_and_full_scale_match_the_rules():
+    data = _noisy_stream(9, S=3, addresses=[3, 9, 12])
+    ref = _reference_decode(data, 3, [3, 9, 12], 72.0)
+    got = fob.decode_bytes(data, 3, 72.0, [3, 9, 12])
+    assert got[3] == ref[3]
+    for a, b in zip(got[:3], ref[:3]):
+        assert np.array_equal(a, b, equal_nan=True)
+
+
+def test_garbage_run_split_over_feeds_is_one_resync():
+    pos, q = _frames(F=4)
+    good = fob.encode_frames(pos, q)
+    data = good[:105] + bytes(range(1, 60)) + good[105:]
+    d = fob.Decoder()
+    for i in range(0, len(data), 7):              # the run of 59 bytes spans 9 feeds
+        d.feed(data[i:i + 7])
+    d.flush()
+    assert d.counters["resyncs"] == 1 and d.counters["bytes_discarded"] == 59
+    assert d.counters["complete_frames"] == 4
+
+
+def test_feed_of_nothing_but_garbage_continues_the_run():
+    d = fob.Decoder()
+    d.feed(b"\x01\x02")
+    d.feed(b"\x03")
+    d.feed(b"")
+    d.flush()
+    assert d.counters["resyncs"] == 1 and d.counters["bytes_discarded"] == 3
+
+
+def test_two_byte_word_reader_matches_decode_words_for_every_value():
+    raw = np.arange(-32768, 32768, 4)[:16380].reshape(-1, 7)     # every 14-bit word but 4
+    b = fob.encode_words(raw)
+    b[:, 0] |= 0x80                                # the phase bit is ignored
+    assert np.array_equal(fob._words16(b), fob.decode_words(b))
+    assert np.array_equal(fob._words16(b), raw)

@@ -238,3 +238,158 @@ def test_bad_marker_kind(tmp_path):
     with pytest.raises(ValueError, match="marker kind"):
         w.marker(0.0, "party")
     w.close()
+
+
+# ---------------------------------------------------------------- the vectorised reader
+def _rec(tag: bytes, payload: bytes) -> bytes:
+    return m7log._record(tag, payload)
+
+
+def _varied_log(path, data: bytes, seed=0, markers=True, header=None, huge_at=None):
+    """`data` in chunks of random sizes (1..400 bytes, one of `huge_at` bytes), with markers."""
+    rng = np.random.default_rng(seed)
+    h = m7log.make_header(header or {"rate_hz": 30.0})
+    out = bytearray(m7log.MAGIC + _rec(b"H", json.dumps(h).encode()))
+    i, t, k = 0, 10.0, 0
+    while i < len(data):
+        n = huge_at if (huge_at and k == 5) else int(rng.integers(1, 400))
+        t += n / 11520.0
+        if markers and k % 17 == 3:
+            out += _rec(b"M", m7log._F64.pack(t) + json.dumps({"kind": "note", "text": str(k)}).encode())
+        out += _rec(b"D", m7log._F64.pack(t) + data[i:i + n])
+        i, k = i + n, k + 1
+    out += _rec(b"E", b"{}")
+    with open(path, "wb") as f:
+        f.write(out)
+    return path
+
+
+def _same(a, b):
+    assert np.array_equal(a.t, b.t) and np.array_equal(a.valid, b.valid)
+    assert np.array_equal(a.pos, b.pos, equal_nan=True) and np.array_equal(a.quat, b.quat, equal_nan=True)
+    assert a.markers == b.markers and a.meta == b.meta and a.rate_hz == b.rate_hz
+
+
+@pytest.mark.parametrize("ahead", [9, 100, 1000, 4099])
+def test_read_ahead_ending_inside_a_record_changes_nothing(tmp_path, monkeypatch, ahead):
+    _, _, data = _capture(F=200)
+    p = _varied_log(str(tmp_path / "v.m7"), data)
+    whole = m7log.read_streams(p)
+    monkeypatch.setattr(m7log, "READ_AHEAD", ahead)
+    _same(m7log.read_streams(p), whole)
+    assert whole.frames == 200 and whole.valid.all() and len(whole.markers) > 3
+
+
+def test_chunks_of_varying_sizes_decode_like_the_raw_stream(tmp_path):
+    _, _, data = _capture(F=300)
+    p = _varied_log(str(tmp_path / "v.m7"), data, markers=False)
+    s = m7log.read_streams(p)
+    pos_in, q_dev, valid, c, _ = fob.decode_bytes(data)
+    assert np.array_equal(s.valid, valid) and np.array_equal(s.pos, pos_in * INCH)
+    st = s.meta["log_stats"]
+    assert {k: st[k] for k in c} == c
+    assert m7log.read_raw(p)[1] == data
+
+
+def test_a_whole_record_inside_chunk_data_stays_data(tmp_path):
+    # chunk bytes that look like complete log records (valid checksums too)
+    fake = _rec(b"D", m7log._F64.pack(1.0) + b"\x01" * 30) + _rec(b"E", b"{}") + _rec(b"H", b"{}")
+    data = (fake * 50)[:5000]
+    p = _varied_log(str(tmp_path / "f.m7"), data, markers=False)
+    assert m7log.read_raw(p)[1] == data
+    s = m7log.read_streams(p)
+    assert s.meta["log_stats"]["bytes"] == len(data) and s.meta["log_stats"]["clean_close"]
+
+
+def test_chunk_bigger_than_the_read_ahead(tmp_path, monkeypatch):
+    _, _, data = _capture(F=200)
+    p = _varied_log(str(tmp_path / "h.m7"), data, huge_at=9000)
+    whole = m7log.read_streams(p)
+    monkeypatch.setattr(m7log, "READ_AHEAD", 2000)
+    _same(m7log.read_streams(p), whole)
+    assert whole.frames == 200
+
+
+def _corrupt_record(path, k, fn):
+    starts = _record_starts(path)
+    b = bytearray(open(path, "rb").read())
+    fn(b, starts[k])
+    open(path, "wb").write(bytes(b))
+    return starts[k]
+
+
+def test_checksum_error_in_the_middle_of_a_read_ahead_is_garbled_at_its_byte(tmp_path):
+    _, _, data = _capture(F=100)
+    p = _varied_log(str(tmp_path / "c.m7"), data, markers=False)
+    at = _corrupt_record(p, 20, lambda b, o: b.__setitem__(o + 14, b[o + 14] ^ 0x40))
+    with pytest.raises(DataError, match=f"checksum mismatch in the record at byte {at}"):
+        m7log.read_streams(p)
+
+
+def test_checksum_error_in_the_last_record_is_a_torn_tail(tmp_path):
+    _, _, data = _capture(F=100)
+    p = _varied_log(str(tmp_path / "c.m7"), data, markers=False)
+    b = bytearray(open(p, "rb").read())
+    b[-6] ^= 1                                  # inside the end record
+    open(p, "wb").write(bytes(b))
+    s = m7log.read_streams(p)
+    st = s.meta["log_stats"]
+    assert st["torn_reason"] == "checksum mismatch on the last record" and not st["clean_close"]
+    assert s.frames == 100
+
+
+def test_short_data_chunk_inside_a_read_ahead_is_garbled(tmp_path):
+    _, _, data = _capture(F=50)
+    p = _varied_log(str(tmp_path / "s.m7"), data, markers=False)
+    starts = _record_starts(p)
+    b = open(p, "rb").read()
+    open(p, "wb").write(b[:starts[10]] + _rec(b"D", b"1234") + b[starts[10]:])
+    with pytest.raises(DataError, match="short data chunk"):
+        m7log.read_streams(p)
+
+
+def test_second_header_inside_a_read_ahead_names_its_end(tmp_path):
+    _, _, data = _capture(F=50)
+    p = _varied_log(str(tmp_path / "s.m7"), data, markers=False)
+    starts = _record_starts(p)
+    hdr = _rec(b"H", b"{}")
+    b = open(p, "rb").read()
+    open(p, "wb").write(b[:starts[10]] + hdr + b[starts[10]:])
+    with pytest.raises(DataError, match=f"second header at byte {starts[10] + len(hdr)}"):
+        m7log.read_streams(p)
+
+
+def test_blocks_cut_inside_one_read_ahead_join_to_the_whole_take(tmp_path):
+    _, _, data = _capture(F=400)
+    p = _varied_log(str(tmp_path / "b.m7"), data)
+    whole = m7log.read_streams(p)
+    blocks = list(m7log.iter_streams(p, block_frames=7))
+    assert len(blocks) > 40
+    # a block ends with the chunk (<= 399 bytes) that brings 7 frames' worth of bytes
+    assert all(b.frames <= 12 for b in blocks) and sum(b.frames for b in blocks) == 400
+    _same(m7log.concat_streams(blocks), whole)
+
+
+def test_take_from_a_pipe_grows_its_arrays_without_a_size(tmp_path, monkeypatch):
+    import io
+    import sys
+    _, _, data = _capture(F=5000)
+    p = str(tmp_path / "p.m7")
+    m7log.write_synthetic(p, {}, data, 100.0)
+    whole = m7log.read_streams(p)
+    monkeypatch.setattr(m7log, "READ_AHEAD", 10_000)         # ~50 reads, the arrays grow ~6 times
+    monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(open(p, "rb").read())))
+    piped = m7log.read_streams("-")
+    assert piped.frames == 5000
+    _same(piped, whole)
+
+
+def test_record_chain_stops_before_a_cut_or_unknown_record():
+    recs = [_rec(b"D", bytes(20))] * 100 + [_rec(b"M", bytes(12)), _rec(b"D", bytes(3))]
+    b = np.frombuffer(b"".join(recs) + b"Q" + bytes(20), np.uint8)
+    offs, lens = m7log._record_chain(b)
+    assert offs.size == 102 and lens[:100].tolist() == [20] * 100 and lens[100:].tolist() == [12, 3]
+    assert offs[-1] == 100 * 29 + 21
+    cut = b[:int(offs[-1]) + 5]                               # the last one cut short
+    assert m7log._record_chain(cut)[0].size == 101
+    assert m7log._record_chain(b[1:])[0].size == 0          # not at a record start
