@@ -15,7 +15,9 @@ and a set of logs with injected faults written to --faults (default a
 temporary folder): harsh simulations, random chunking with bit errors, lost
 bytes and garbage, markers of every kind, empty chunks, a huge chunk, torn
 tails, zero fill, checksum errors, bad tags, a second header, short chunks,
-a header without a rate, other addresses and full scale.
+a header without a rate, other addresses and full scale; with --record also
+live recordings from the emulator (bit errors, lost bytes, a disconnect and
+reconnect, a stall).
 Exit code 0 when every take matches.
 """
 from __future__ import annotations
@@ -203,6 +205,36 @@ def make_faults(d: str) -> list[str]:
     return paths
 
 
+def record_faults(d: str) -> list[str]:
+    """Live recordings (`mocap7 record` on the project's emulator, pseudo-terminals):
+    chunks as the port delivered them, bit errors, lost bytes, a disconnect
+    and reconnect, a stall (gap and reconnect markers)."""
+    from mocap7 import emulator, fob
+
+    rng = np.random.default_rng(0)
+    F = 1500
+    t = np.arange(F)[:, None, None] / 50.0
+    pos = 30 + 10 * np.sin(t + rng.uniform(0, 6, (1, 7, 3)))
+    q = rng.normal(size=(F, 7, 4)) * 0.01 + np.array([1.0, 0, 0, 0])
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    frames = emulator.split_frames(fob.encode_frames(pos, q))
+    paths = []
+    for name, kw in (("rec_errors_reconnect", dict(rate_hz=100, bit_errors=0.01, drop_bytes=0.01, seed=5,
+                                                   link=os.path.join(d, "flock"), disconnect_after=1.0,
+                                                   reconnect_after=1.5)),
+                     ("rec_stall", dict(rate_hz=100, stall=(0.8, 3.3), bit_errors=0.01, drop_bytes=0.005, seed=6))):
+        e = emulator.FlockEmulator(frames, **kw).start()
+        out = os.path.join(d, name + ".m7")
+        try:
+            subprocess.run([sys.executable, "-m", "mocap7.cli.main", "record", "--port", kw.get("link") or e.path,
+                            "-o", out, "--duration", "5", "--force"], check=True, capture_output=True,
+                           timeout=60, env=dict(os.environ, PYTHONPATH=ROOT))
+        finally:
+            e.stop()
+        paths.append(out)
+    return paths
+
+
 def takes_by_default(faults: str) -> list[str]:
     paths = [LONG] if os.path.exists(LONG) else []
     paths += sorted(glob.glob(os.path.join(ROOT, "fixtures", "*.m7")))
@@ -229,6 +261,7 @@ def main() -> int:
     ap.add_argument("takes", nargs="*")
     ap.add_argument("--base", default=None)
     ap.add_argument("--faults", default=None)
+    ap.add_argument("--record", action="store_true", help="also record takes from the emulator (~15 s)")
     ap.add_argument("--dump", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.dump:
@@ -238,6 +271,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         faults = a.faults or os.path.join(tmp, "faults")
         paths = [os.path.abspath(p) for p in a.takes] or takes_by_default(faults)
+        if a.record:
+            paths += record_faults(faults)
         base = os.path.join(tmp, "base")
         os.makedirs(base)
         rev = a.base or subprocess.run(["git", "-C", ROOT, "merge-base", "HEAD", "main"], check=True,
