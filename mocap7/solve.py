@@ -418,7 +418,7 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
         if k.endswith("_unreach"):
             irep.setdefault("unreachable_fraction", {})[k[:-8]] = round(v / F, 4)
         else:
-            irep[k] = round(v / F, 3)
+            irep[k] = round(v / F, 4 if k.endswith("_fraction") else 3)
     return loc, trans, irep
 
 
@@ -434,7 +434,7 @@ def _bones(cal, wpos, wquat, sites):
 
 def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep) -> dict:
     """The targets that look along time, for the whole take: the feet (foot
-    lock, kept above the floor). The rest is made per block (_block_targets).
+    lock). The rest is made per block (_block_targets).
 
     Retargeting (actor -> character): leg things scale about the floor origin
     by 1/r_leg (the root travels with the leg-length ratio), the trunk's
@@ -452,17 +452,20 @@ def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep) 
         if opts.foot_lock:
             p_ankle, contact = _foot_lock(p_ankle, rate_hz)
             irep[f"{side}_foot_contact_fraction"] = round(float(contact.mean()), 4)
-        if opts.floor:
-            p_ankle, lifted = _keep_above_floor(character, side, g_foot, p_ankle, gpos_T, grot_T)
-            irep[f"{side}_foot_floor_lift_fraction"] = round(float(lifted), 4)
         tg[f"g_{side}_foot"], tg[f"p_{side}_ankle"] = g_foot, p_ankle
     return tg
 
 
-def _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T) -> None:
+def _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T, irep) -> None:
     """The frame-by-frame targets of one block into tg: hips, chest, head,
-    hands, and the paper's normal vectors (see _sensor_targets)."""
+    hands, the paper's normal vectors, the ankles kept above the floor (see
+    _sensor_targets)."""
     roles = character.roles
+    if opts.floor:
+        for side in ("left", "right"):
+            tg[f"p_{side}_ankle"], lifted = _keep_above_floor(character, side, tg[f"g_{side}_foot"],
+                                                              tg[f"p_{side}_ankle"], gpos_T, grot_T)
+            irep[f"{side}_foot_floor_lift_fraction"] = lifted
     r_leg = cal.ratios.get("leg", 1.0)
     r_sp = cal.ratios.get("spine", 1.0)
     sites = ["hip", "head", "left_hand", "right_hand"] + (["chest"] if chest_ok else [])
@@ -504,7 +507,7 @@ def _ik_block(character, cal, tg, opts, chest_ok, loc, trans, tpose_m=None, keep
     grot_T, gpos_T = tpose_m or _tpose_m(character)
     tpose_local = np.asarray(character.tpose, dtype=float)
     irep: dict = {}
-    _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T)
+    _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T, irep)
     kin = _Kin(sk, tpose_local, F)
     G, P = kin.G, kin.P
     set_global, fk_from = kin.set_global, kin.refresh
