@@ -72,9 +72,22 @@ def uniform_clock(s: SensorStreams, report: dict, min_gap_s: float = 0.25) -> Se
 
 def drop_saturated(s: SensorStreams, report: dict) -> np.ndarray:
     fs = s.full_scale_m
-    sat = np.any(np.abs(s.pos) >= fs * (1 - 1e-3), axis=-1) & s.valid
+    sat = _any3(np.abs(s.pos) >= fs * (1 - 1e-3)) & s.valid
     report["saturated"] = int(sat.sum())
-    return s.valid & ~sat & np.all(np.isfinite(s.pos), axis=-1) & np.all(np.isfinite(s.quat), axis=-1)
+    return s.valid & ~sat & _all_last(np.isfinite(s.pos)) & _all_last(np.isfinite(s.quat))
+
+
+def _any3(b: np.ndarray) -> np.ndarray:
+    """np.any(b, axis=-1) for a last axis of 3 (a reduction over so short an axis is slow)."""
+    return b[..., 0] | b[..., 1] | b[..., 2]
+
+
+def _all_last(b: np.ndarray) -> np.ndarray:
+    """np.all(b, axis=-1), written out over the (short) last axis."""
+    out = b[..., 0].copy()
+    for i in range(1, b.shape[-1]):
+        out &= b[..., i]
+    return out
 
 
 def _last_valid_index(valid: np.ndarray) -> np.ndarray:
@@ -98,18 +111,39 @@ def _parity(pos: np.ndarray, valid: np.ndarray):
     F, S, _ = pos.shape
     prev = _last_valid_index(valid)
     has_prev = prev >= 0
-    pp = np.take_along_axis(pos, np.maximum(prev, 0)[:, :, None], axis=0)
-    p = np.nan_to_num(pos)
-    pp = np.nan_to_num(pp)
-    dot = np.sum(p * pp, axis=-1)
-    same = Q.norm(p - pp)
-    other = Q.norm(p + pp)
     gap = np.arange(F)[:, None] - prev
     new_seg = valid & (~has_prev | (gap > 4))
-    flip = valid & has_prev & ~new_seg & (dot < 0) & (other < same)
+    pp = _previous_good(pos, valid, prev)
+    # only samples that follow a good one in their stretch can flip; NaN (invalid) compares False
+    cont = valid & ~new_seg
+    dot = _dot3(pos, pp)
+    fi, fk = np.nonzero(cont & (dot < 0))
+    p, q = pos[fi, fk], pp[fi, fk]
+    flip = np.zeros((F, S), dtype=bool)
+    flip[fi, fk] = Q.norm(p + q) < Q.norm(p - q)
     parity = np.cumsum(flip, axis=0) % 2
     seg = np.cumsum(new_seg, axis=0)
     return np.where(parity == 1, -1.0, 1.0), flip, seg
+
+
+def _dot3(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Dot product over a last axis of 3, summed in order (as np.sum(u * v, axis=-1))."""
+    out = u[..., 0] * v[..., 0]
+    out += u[..., 1] * v[..., 1]
+    out += u[..., 2] * v[..., 2]
+    return out
+
+
+def _previous_good(x: np.ndarray, valid: np.ndarray, prev: np.ndarray) -> np.ndarray:
+    """x at the last valid frame before each frame (`prev` from _last_valid_index),
+    NaN where there is none. Mostly the frame before: shift, then patch the rest."""
+    out = np.empty_like(x)
+    out[:1] = np.nan
+    out[1:] = x[:-1]
+    fi, fk = np.nonzero(~valid[:-1])
+    pi = prev[fi + 1, fk]
+    out[fi + 1, fk] = np.where((pi >= 0)[:, None], x[np.maximum(pi, 0), fk], np.nan)
+    return out
 
 
 def _seg_choose(seg: np.ndarray, valid: np.ndarray, cost_keep: np.ndarray, cost_flip: np.ndarray) -> np.ndarray:
@@ -133,13 +167,13 @@ def repair_hemisphere(pos: np.ndarray, valid: np.ndarray, sites, report: dict) -
     hip on both branches, so the choice is summed over the whole stretch)."""
     sign, flip, seg = _parity(pos, valid)
     out = pos * sign[:, :, None]
-    S = pos.shape[1]
     idx = {s: i for i, s in enumerate(sites)}
     resolved: dict[int, np.ndarray] = {}
 
     def fix(k, keep_cost, flip_cost):
         g = _seg_choose(seg[:, k], valid[:, k], keep_cost, flip_cost)
-        out[:, k] *= g[:, None]
+        if np.any(g < 0):
+            out[:, k] *= g[:, None]
         resolved[k] = _ffill(out[:, k], valid[:, k]) if np.any(valid[:, k]) else out[:, k]
 
     for name in ("left_foot", "right_foot"):
@@ -163,20 +197,24 @@ def repair_hemisphere(pos: np.ndarray, valid: np.ndarray, sites, report: dict) -
         k = idx[name]
         p = np.nan_to_num(out[:, k])
         ck = sum(np.maximum(Q.norm(p - resolved[r]) - reach, 0) for r in refs)
-        cf = sum(np.maximum(Q.norm(-p - resolved[r]) - reach, 0) for r in refs)
+        cf = sum(np.maximum(Q.norm(p + resolved[r]) - reach, 0) for r in refs)   # |-p - r| = |p + r|
         fix(k, ck, cf)
     report["hemisphere_flips"] = int(flip.sum())
-    report["hemisphere_stretches"] = int(sum(len(np.unique(seg[valid[:, k], k])) for k in range(S)))
+    # every stretch starts at a valid sample with its own id: the last id counts them
+    report["hemisphere_stretches"] = int(seg[-1].sum()) if len(seg) else 0
     return out
 
 
 def _ffill(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    F = x.shape[0]
-    idx = np.where(valid, np.arange(F), -1)
-    idx = np.maximum.accumulate(idx)
-    first = np.argmax(valid) if np.any(valid) else 0
-    idx = np.where(idx < 0, first, idx)
-    return x[idx]
+    """Invalid samples take the last valid one (before the first: the first valid one).
+    A copy; only the invalid samples are gathered (most samples are valid)."""
+    miss = np.nonzero(~valid)[0]
+    out = x.copy()
+    if miss.size == 0:
+        return out
+    last = np.maximum.accumulate(np.where(valid, np.arange(x.shape[0]), -1))[miss]
+    out[miss] = x[np.where(last < 0, np.argmax(valid), last)]
+    return out
 
 
 def detect_spikes(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, spike_m: float, spike_deg: float,
@@ -339,16 +377,13 @@ def clean(s: SensorStreams, *, smooth_hz: float | None = 6.0, max_fill_s: float 
     pos = np.where(valid[..., None], s.pos, np.nan)
     quat = np.where(valid[..., None], s.quat, np.nan)
     pos = repair_hemisphere(pos, valid, list(s.sites), report)
-    # quaternion sign continuity over valid samples
-    qf = _ffill_all(quat, valid)
-    quat = Q.unroll(qf, axis=0)
-    quat = np.where(valid[..., None], quat, np.nan)
+    quat = _sign_continuous(quat, valid)
     valid = detect_spikes(pos, quat, valid, spike_m, spike_deg, report)
     pos, quat, long_gap = fill_gaps(pos, quat, valid, s.rate_hz, max_fill_s, report)
     dead = ~np.any(valid, axis=0)
     report["dead_sensors"] = [s.sites[k] for k in np.nonzero(dead)[0]]
-    quat = Q.unroll(np.nan_to_num(quat), axis=0)
-    pos = np.nan_to_num(pos)
+    quat = _unroll(_finite(quat))
+    pos = _finite(pos)
     if smooth_hz:
         pos = lowpass(pos, s.rate_hz, smooth_hz)
         quat = Q.normalize(lowpass(quat, s.rate_hz, smooth_hz))
@@ -357,11 +392,35 @@ def clean(s: SensorStreams, *, smooth_hz: float | None = 6.0, max_fill_s: float 
     return out, report, long_gap
 
 
-def _ffill_all(q: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    out = np.empty_like(q)
-    for k in range(q.shape[1]):
-        if np.any(valid[:, k]):
-            out[:, k] = _ffill(q[:, k], valid[:, k])
-        else:
-            out[:, k] = Q.IDENTITY
-    return out
+def _sign_continuous(q: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Quaternion sign continuity over the valid samples (q and -q are one
+    rotation): each valid sample's sign follows the last valid one before it.
+    The same as unrolling the forward-filled sequence (Q.unroll), whose filled
+    samples never flip; invalid samples come back NaN."""
+    F = q.shape[0]
+    out = np.where(valid[..., None], q, np.nan)
+    if F < 2:
+        return out
+    prev = _last_valid_index(valid)
+    d = np.einsum("...i,...i->...", out[1:], _previous_good(out, valid, prev)[1:])
+    return _flip_where(out, (d < 0) & valid[1:] & (prev[1:] >= 0))
+
+
+def _unroll(q: np.ndarray) -> np.ndarray:
+    """Q.unroll along the frames (sign-continuous sequence), as one multiply."""
+    if q.shape[0] < 2:
+        return np.array(q, dtype=float)
+    return _flip_where(q, np.einsum("...i,...i->...", q[1:], q[:-1]) < 0)
+
+
+def _flip_where(q: np.ndarray, neg: np.ndarray) -> np.ndarray:
+    """Negate q[i] where an odd number of neg[:i] is set (neg (F-1, S): frame i+1 against i)."""
+    odd = (np.cumsum(neg, axis=0, dtype=np.int32) & 1).astype(bool)
+    sign = np.ones(q.shape[:-1])
+    sign[1:][odd] = -1.0
+    return q * sign[..., None]
+
+
+def _finite(x: np.ndarray) -> np.ndarray:
+    """np.nan_to_num(x), without the copy when x is already finite."""
+    return x if np.isfinite(x).all() else np.nan_to_num(x)
