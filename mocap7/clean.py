@@ -228,80 +228,172 @@ def detect_spikes(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, spike_m:
     the same vector). A genuine fast motion stays close to such a bridge: a
     waving hand deviates by ~2 cm over 4 frames at 30 Hz, a kick by < 5 cm.
     Orientation: a sample further than `spike_deg` from both neighbours,
-    beyond half the neighbours' own separation."""
+    beyond half the neighbours' own separation.
+
+    Both tests run only where they can fire (see _bent_windows and
+    _turned_samples): the few candidates are gathered and tested by the
+    formulas above, so the result is that of testing every sample."""
     F = pos.shape[0]
     bad = np.zeros(valid.shape, dtype=bool)
-    cands = []
-    # in blocks (with a margin) so the arrays stay in cache; candidates keep global indices
-    for a in range(0, F, SPIKE_BLOCK):
-        lo, hi = max(0, a - 4), min(F, a + SPIKE_BLOCK + 4)
-        for c in _spike_candidates(np.nan_to_num(pos[lo:hi]), valid[lo:hi], spike_m):
-            start = c[1] + lo
-            if a <= start < a + SPIKE_BLOCK:
-                cands.append((c[0], start, c[2], c[3]))
+    bent = _bent(pos, spike_m)
+    cands = [_spike_runs(pos, valid, bent, spike_m, L) for L in (1, 2, 3)]
+    score, start, length, sensor = (np.concatenate(c) for c in zip(*cands))
     # a spike also bends the bridges of the runs next to it: keep the best
     # explanation, then only runs that do not touch an accepted one
-    cands.sort(reverse=True)
-    taken = np.zeros(valid.shape, dtype=bool)
-    for sc, a, L, k in cands:
-        lo, hi = max(0, a - 1), min(F, a + L + 1)
-        if taken[lo:hi, k].any():
-            continue
-        taken[lo:hi, k] = True
-        bad[a:a + L, k] = True
+    keep = _best_runs(score, start, length, sensor)
+    for off in range(3):
+        m = keep & (length > off)
+        bad[start[m] + off, sensor[m]] = True
     n_pos = int(bad.sum())
-    for a in range(1, F - 1, SPIKE_BLOCK):
-        b = min(F - 1, a + SPIKE_BLOCK)
-        q = np.nan_to_num(quat[a - 1:b + 1])
-        d_prev = np.degrees(Q.angle_between(q[1:-1], q[:-2]))
-        d_next = np.degrees(Q.angle_between(q[1:-1], q[2:]))
-        span = np.degrees(Q.angle_between(q[:-2], q[2:]))
-        okq = valid[a:b] & valid[a - 1:b - 1] & valid[a + 1:b + 1]
-        bad[a:b] |= okq & (np.minimum(d_prev, d_next) - 0.5 * span > spike_deg)
-
+    bad[1:F - 1] |= _orientation_spikes(quat, valid, spike_deg)
     report["spikes"] = int(bad.sum())
     report["spikes_position"] = n_pos
     return valid & ~bad
 
 
-SPIKE_BLOCK = 8192
+def _spike_runs(pos: np.ndarray, valid: np.ndarray, bent: np.ndarray, spike_m: float, L: int):
+    """The glitch runs of length L (see detect_spikes): arrays (score, start, L, sensor)."""
+    F = pos.shape[0]
+    empty = (np.zeros(0), np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp))
+    if F - L - 3 <= 0:
+        return empty
+    a, k = np.nonzero(_bent_windows(valid, bent, L))
+    a += 2
+    w = np.nan_to_num(pos[a[:, None] + np.arange(-2, L + 2), k[:, None]])
+    cond, mag_min = _bridge_test(w, L, spike_m)
+    return mag_min[cond], a[cond], np.full(int(cond.sum()), L, dtype=np.intp), k[cond]
 
 
-def _spike_candidates(p: np.ndarray, valid: np.ndarray, spike_m: float) -> list:
-    """Candidate glitch runs (score, start, length, sensor) in one window (see detect_spikes)."""
-    F = p.shape[0]
-    cands = []
-    for L in (1, 2, 3):
-        n = F - L - 3          # starts a = 2 .. F-L-2
-        if n <= 0:
-            continue
-        a0 = 2
-        pm2, pm1 = p[a0 - 2:a0 - 2 + n], p[a0 - 1:a0 - 1 + n]
-        pp1, pp2 = p[a0 + L:a0 + L + n], p[a0 + L + 1:a0 + L + 1 + n]
-        ok = (valid[a0 - 2:a0 - 2 + n] & valid[a0 - 1:a0 - 1 + n] & valid[a0 + L:a0 + L + n]
-              & valid[a0 + L + 1:a0 + L + 1 + n])
-        T = L + 1.0
-        v0 = (pm1 - pm2) * T
-        v1 = (pp2 - pp1) * T
-        devs = []
-        for i in range(1, L + 1):
-            s = i / T
-            h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
-            bridge = h00 * pm1 + h10 * v0 + h01 * pp1 + h11 * v1
-            ok &= valid[a0 + i - 1:a0 + i - 1 + n]
-            devs.append(p[a0 + i - 1:a0 + i - 1 + n] - bridge)
-        mags = [Q.norm(d) for d in devs]           # each (n, S)
-        mag_min = mags[0] if L == 1 else np.minimum.reduce(mags)
-        # the bridge is less sure across a sharp change of velocity: widen the bar there
-        thr = spike_m + 0.25 * Q.norm(v1 - v0) / T
-        cond = ok & (mag_min > thr)
-        if L > 1 and cond.any():
-            mean = sum(devs) / L
-            spread = np.maximum.reduce([Q.norm(d - mean) for d in devs])
-            cond &= spread < 0.35 * Q.norm(mean)
-        for a, k in np.argwhere(cond):
-            cands.append((float(mag_min[a, k]), int(a + a0), L, int(k)))
-    return cands
+SPIKE_BOUND = 2.0
+
+
+def _bent(pos: np.ndarray, spike_m: float) -> np.ndarray | None:
+    """(F - 2, S) bool for centres 1 .. F-2: a second difference of at least
+    spike_m / SPIKE_BOUND (or not finite); None: test every window.
+
+    The Hermite bridge is exact on a straight line, so a sample's distance
+    from it is a fixed combination of the window's second differences, at
+    most 1.19 times the largest of them (L = 3; 0.75 for L = 1;
+    test_clean_fast checks SPIKE_BOUND against it). A run further than
+    spike_m from its bridge therefore needs such a second difference in its
+    window; elsewhere the test cannot fire."""
+    if not spike_m > 0 or pos.shape[0] < 3:
+        return None
+    d2 = pos[2:] - 2.0 * pos[1:-1] + pos[:-2]
+    return ~(np.einsum("...i,...i->...", d2, d2) < (spike_m / SPIKE_BOUND) ** 2)
+
+
+def _bent_windows(valid: np.ndarray, bent: np.ndarray | None, L: int) -> np.ndarray:
+    """(F - L - 3, S) bool over run starts a = 2 .. F-L-2: the windows a-2 .. a+L+1
+    that are all valid and hold a bent centre (a-1 .. a+L; see _bent)."""
+    n = valid.shape[0] - L - 3
+    ok = valid[:n].copy()
+    for j in range(1, L + 4):
+        ok &= valid[j:j + n]
+    if bent is None:
+        return ok
+    near = bent[:n].copy()
+    for j in range(1, L + 2):
+        near |= bent[j:j + n]
+    return ok & near
+
+
+def _bridge_test(w: np.ndarray, L: int, spike_m: float):
+    """Windows w (n, L + 4, 3): two good samples, the run of L, two good samples.
+    Returns (is a glitch run (n,), its smallest distance from the bridge (n,))."""
+    pm2, pm1 = w[:, 0], w[:, 1]
+    pp1, pp2 = w[:, L + 2], w[:, L + 3]
+    T = L + 1.0
+    v0 = (pm1 - pm2) * T
+    v1 = (pp2 - pp1) * T
+    devs = []
+    for i in range(1, L + 1):
+        s = i / T
+        h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+        bridge = h00 * pm1 + h10 * v0 + h01 * pp1 + h11 * v1
+        devs.append(w[:, i + 1] - bridge)
+    mags = [Q.norm(d) for d in devs]
+    mag_min = mags[0] if L == 1 else np.minimum.reduce(mags)
+    # the bridge is less sure across a sharp change of velocity: widen the bar there
+    thr = spike_m + 0.25 * Q.norm(v1 - v0) / T
+    cond = mag_min > thr
+    if L > 1 and cond.any():
+        mean = sum(devs) / L
+        spread = np.maximum.reduce([Q.norm(d - mean) for d in devs])
+        cond &= spread < 0.35 * Q.norm(mean)
+    return cond, mag_min
+
+
+def _best_runs(score: np.ndarray, start: np.ndarray, length: np.ndarray, sensor: np.ndarray) -> np.ndarray:
+    """Which candidate runs are kept: best score first (ties: later start, longer,
+    higher sensor), a run is dropped when it or a sample beside it belongs to a
+    kept run. The greedy pass done in rounds: a run better than every live run
+    it touches is kept, and the runs it touches die."""
+    n = score.size
+    keep = np.zeros(n, dtype=bool)
+    if n == 0:
+        return keep
+    rank = np.empty(n, dtype=np.intp)
+    rank[np.lexsort((sensor, length, start, score))[::-1]] = np.arange(n)
+    i, j = _touching_runs(start, length, sensor)
+    alive = np.ones(n, dtype=bool)
+    while alive.any():
+        blocked = np.zeros(n, dtype=bool)
+        m = alive[i] & alive[j] & (rank[j] < rank[i])
+        blocked[i[m]] = True
+        won = alive & ~blocked
+        keep |= won
+        alive &= ~won
+        alive[i[won[j]]] = False
+    return keep
+
+
+def _touching_runs(start: np.ndarray, length: np.ndarray, sensor: np.ndarray):
+    """All ordered pairs (i, j), i != j, of runs on one sensor whose spans
+    start-1 .. start+length overlap (their starts are at most 4 apart)."""
+    order = np.lexsort((start, sensor))
+    a, k = start[order], sensor[order]
+    pi, pj = [], []
+    d = 1
+    while d < order.size:
+        close = (k[d:] == k[:-d]) & (a[d:] - a[:-d] <= 4)
+        if not close.any():
+            break
+        x, y = order[:-d][close], order[d:][close]
+        hit = (start[x] - start[y] < length[y] + 2) & (start[y] - start[x] < length[x] + 2)
+        pi += [x[hit], y[hit]]
+        pj += [y[hit], x[hit]]
+        d += 1
+    if not pi:
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+    return np.concatenate(pi), np.concatenate(pj)
+
+
+TURN_MARGIN = 0.9
+
+
+def _orientation_spikes(quat: np.ndarray, valid: np.ndarray, spike_deg: float) -> np.ndarray:
+    """(F - 2, S) bool for frames 1 .. F-2: a valid sample between two valid ones,
+    further than spike_deg from both beyond half their own separation.
+
+    The test needs both neighbours more than spike_deg away, so it runs only
+    where both adjacent angles exceed TURN_MARGIN * spike_deg (a bare dot product)."""
+    F = quat.shape[0]
+    out = np.zeros((max(F - 2, 0),) + valid.shape[1:], dtype=bool)
+    if F < 3:
+        return out
+    okq = valid[1:-1] & valid[:-2] & valid[2:]
+    if spike_deg > 0:
+        dot = np.abs(np.einsum("...i,...i->...", quat[1:], quat[:-1]))    # frame i+1 against i
+        far = ~(dot >= np.cos(np.radians(TURN_MARGIN * spike_deg) / 2))  # NaN: test it
+        okq &= far[:-1] & far[1:]
+    i, k = np.nonzero(okq)
+    q, qm, qn = (np.nan_to_num(quat[i + o, k]) for o in (1, 0, 2))
+    d_prev = np.degrees(Q.angle_between(q, qm))
+    d_next = np.degrees(Q.angle_between(q, qn))
+    span = np.degrees(Q.angle_between(qm, qn))
+    out[i, k] = np.minimum(d_prev, d_next) - 0.5 * span > spike_deg
+    return out
 
 
 def fill_gaps(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, rate_hz: float, max_fill_s: float,

@@ -118,3 +118,108 @@ def test_saturation_and_finiteness_masks_over_the_short_last_axis():
     np.testing.assert_array_equal(clean._finite(x), np.nan_to_num(x))
     y = r.normal(size=(30, 2, 3))
     assert clean._finite(y) is y
+
+
+def _hermite_deviation_in_second_differences(L):
+    """For each run sample i, the weights g with distance-vector = sum_m g_m * D_m
+    (D_m the window's second differences); None if it is not such a combination."""
+    n, T = L + 4, L + 1.0
+    D = np.zeros((n - 2, n))
+    for m in range(n - 2):
+        D[m, m:m + 3] = [1.0, -2.0, 1.0]
+    out = []
+    for i in range(1, L + 1):
+        s = i / T
+        h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+        c = np.zeros(n)
+        c[1 + i] += 1.0
+        c[1] -= h00 + h10 * T
+        c[0] += h10 * T
+        c[L + 2] -= h01 - h11 * T
+        c[L + 3] -= h11 * T
+        g = np.linalg.lstsq(D.T, c, rcond=None)[0]
+        assert np.abs(D.T @ g - c).max() < 1e-12       # annihilates straight lines
+        out.append(g)
+    return out
+
+
+def test_spike_bound_covers_the_hermite_bridge_of_every_run_length():
+    for L in (1, 2, 3):
+        gains = [np.abs(g).sum() for g in _hermite_deviation_in_second_differences(L)]
+        # every sample of a glitch run is > spike_m away: the smallest gain must stay under the bound
+        assert min(gains) <= clean.SPIKE_BOUND / 1.5
+
+
+def _noisy_take(F=3000, S=4, seed=0, step=0.02):
+    r = np.random.default_rng(seed)
+    pos = np.cumsum(r.normal(0, step, (F, S, 3)), axis=0)
+    for _ in range(60):                                   # glitches of 1-3 samples, some side by side
+        k, a, L = r.integers(S), r.integers(3, F - 8), r.integers(1, 4)
+        pos[a:a + L, k] += r.normal(0, 0.08, 3)
+        if r.random() < 0.3:
+            pos[a + L + 1:a + L + 2, k] += r.normal(0, 0.08, 3)
+    valid = r.random((F, S)) > 0.02
+    quat = Q.normalize(np.cumsum(r.normal(0, 0.15, (F, S, 4)), axis=0))
+    quat[r.integers(1, F - 1, 40), r.integers(0, S, 40)] = Q.normalize(r.normal(size=(40, 4)))
+    return np.where(valid[..., None], pos, np.nan), np.where(valid[..., None], quat, np.nan), valid
+
+
+def _greedy_reference(score, start, length, sensor):
+    cands = sorted(zip(score.tolist(), start.tolist(), length.tolist(), sensor.tolist()), reverse=True)
+    taken, kept = set(), set()
+    for sc, a, L, k in cands:
+        span = {(f, k) for f in range(a - 1, a + L + 1)}
+        if span & taken:
+            continue
+        taken |= span
+        kept.add((a, L, k))
+    return np.array([(a, L, k) in kept for a, L, k in zip(start, length, sensor)], dtype=bool)
+
+
+def test_best_runs_among_spikes_side_by_side_matches_the_sequential_greedy():
+    r = np.random.default_rng(8)
+    for trial in range(20):
+        n = 300
+        start = r.integers(2, 120, n)
+        length = r.integers(1, 4, n)
+        sensor = r.integers(0, 3, n)
+        key = np.unique(np.stack([start, length, sensor], 1), axis=0)
+        start, length, sensor = key[:, 0], key[:, 1], key[:, 2]
+        score = r.choice([0.05, 0.07, 0.1], start.size) if trial % 2 else r.random(start.size)
+        np.testing.assert_array_equal(clean._best_runs(score, start, length, sensor),
+                                      _greedy_reference(score, start, length, sensor))
+
+
+def test_spikes_near_the_bar_in_fast_noisy_motion_match_testing_every_window(monkeypatch):
+    # step 2 cm per sample: many windows near spike_m, so the shortcut's bound is exercised
+    for seed, step in ((0, 0.002), (1, 0.02), (2, 0.035)):
+        pos, quat, valid = _noisy_take(seed=seed, step=step)
+        rep_fast = {}
+        fast = clean.detect_spikes(pos, quat, valid, 0.045, 25.0, rep_fast)
+        with monkeypatch.context() as m:
+            m.setattr(clean, "SPIKE_BOUND", np.inf)       # every window tested
+            m.setattr(clean, "TURN_MARGIN", 0.0)          # every sample tested
+            rep_all = {}
+            every = clean.detect_spikes(pos, quat, valid, 0.045, 25.0, rep_all)
+        assert rep_fast == rep_all and rep_fast["spikes_position"] > 0
+        np.testing.assert_array_equal(fast, every)
+
+
+def test_orientation_spike_between_two_valid_neighbours_matches_the_plain_formula():
+    pos, quat, valid = _noisy_take(seed=3)
+    got = clean._orientation_spikes(quat, valid, 25.0)
+    q = np.nan_to_num(quat)
+    d_prev = np.degrees(Q.angle_between(q[1:-1], q[:-2]))
+    d_next = np.degrees(Q.angle_between(q[1:-1], q[2:]))
+    span = np.degrees(Q.angle_between(q[:-2], q[2:]))
+    want = valid[1:-1] & valid[:-2] & valid[2:] & (np.minimum(d_prev, d_next) - 0.5 * span > 25.0)
+    assert want.sum() > 10
+    np.testing.assert_array_equal(got, want)
+
+
+def test_spikes_in_takes_too_short_for_a_window_are_none():
+    for F in (0, 1, 2, 3, 4, 5, 6):
+        pos, quat, valid = (x[:F] for x in _noisy_take(F=100, seed=4))
+        rep = {}
+        out = clean.detect_spikes(pos, quat, valid, 0.045, 25.0, rep)
+        assert out.shape == valid.shape and rep["spikes"] >= 0
