@@ -405,10 +405,7 @@ def fill_gaps(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, rate_hz: flo
     F, S, _ = pos.shape
     pos = pos.copy()
     quat = quat.copy()
-    long_gap = np.zeros((F, S), dtype=bool)
     filled = 0
-    gaps = []
-    t = np.arange(F, dtype=float)
     for k in range(S):
         v = valid[:, k]
         nv = int(v.sum())
@@ -419,8 +416,9 @@ def fill_gaps(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, rate_hz: flo
         good = np.nonzero(v)[0]
         miss = np.nonzero(~v)[0]
         filled += miss.size
-        if nv >= 2:
-            pos[miss, k] = PchipInterpolator(good, pos[good, k], axis=0, extrapolate=False)(t[miss])
+        inner = miss[(miss > good[0]) & (miss < good[-1])]
+        if nv >= 2 and inner.size:
+            pos[inner, k] = _pchip_at(good, pos[good, k], inner)
         # before the first / after the last valid sample: hold
         before = miss[miss < good[0]]
         after = miss[miss > good[-1]]
@@ -435,19 +433,52 @@ def fill_gaps(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, rate_hz: flo
         frac = np.clip((miss - pi) / span, 0.0, 1.0)
         frac = np.where(prev < 0, 1.0, np.where(nxt >= nv, 0.0, frac))
         quat[miss, k] = Q.slerp(quat[pi, k], quat[ni, k], frac)
-        # gap lengths
-        edges = np.diff(np.concatenate([[0], (~v).astype(int), [0]]))
-        starts = np.nonzero(edges == 1)[0]
-        ends = np.nonzero(edges == -1)[0]
-        for a, b in zip(starts, ends):
-            gaps.append((k, int(a), int(b - a)))
-            if (b - a) / rate_hz > max_fill_s:
-                long_gap[a:b, k] = True
+    sensor, start, length = _gap_runs(valid)
+    counted = np.any(valid, axis=0)[sensor]              # a dead sensor has no gaps, it is dead
+    sensor, start, length = sensor[counted], start[counted], length[counted]
+    long = length / rate_hz > max_fill_s
+    long_gap = _mark_runs(valid.shape, sensor[long], start[long], length[long])
     report["filled_records"] = int(filled)
-    report["gaps"] = len(gaps)
-    report["long_gaps"] = [dict(sensor=int(k), frame=a, frames=n) for (k, a, n) in gaps if n / rate_hz > max_fill_s]
-    report["longest_gap_frames"] = max((n for (_, _, n) in gaps), default=0)
+    report["gaps"] = int(start.size)
+    report["long_gaps"] = [dict(sensor=int(k), frame=int(a), frames=int(n))
+                           for k, a, n in zip(sensor[long], start[long], length[long])]
+    report["longest_gap_frames"] = int(length.max()) if length.size else 0
     return pos, quat, long_gap
+
+
+def _pchip_at(x: np.ndarray, y: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """PchipInterpolator(x, y, axis=0)(xi) for xi strictly inside x's range.
+
+    A PCHIP piece between two knots depends on those two knots and one more on
+    each side (the slopes at a knot come from its neighbours; at the ends, from
+    the two next knots), so only the knots around the pieces xi falls in are
+    given to it: the same numbers, without the derivatives of every knot of a
+    long take."""
+    n = x.size
+    piece = np.searchsorted(x, xi) - 1
+    knots = np.unique(np.clip(piece[:, None] + np.arange(-1, 3), 0, n - 1))
+    return PchipInterpolator(x[knots], y[knots], axis=0, extrapolate=False)(xi)
+
+
+def _gap_runs(valid: np.ndarray):
+    """The runs of invalid samples, sensor by sensor, in time order: arrays
+    (sensor, first frame, length)."""
+    F, S = valid.shape
+    edges = np.diff(np.concatenate([np.zeros((1, S), dtype=np.int8), (~valid).astype(np.int8),
+                                    np.zeros((1, S), dtype=np.int8)]), axis=0)
+    ks, a = np.nonzero(edges.T == 1)
+    ke, b = np.nonzero(edges.T == -1)
+    return ks, a, b - a
+
+
+def _mark_runs(shape, sensor: np.ndarray, start: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """(F, S) bool, True over the given runs."""
+    mark = np.zeros(shape, dtype=bool)
+    n = int(length.sum())
+    if n:
+        offset = np.arange(n) - np.repeat(np.cumsum(length) - length, length)
+        mark[np.repeat(start, length) + offset, np.repeat(sensor, length)] = True
+    return mark
 
 
 def lowpass(x: np.ndarray, rate_hz: float, cutoff_hz: float | None, axis: int = 0) -> np.ndarray:

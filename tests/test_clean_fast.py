@@ -223,3 +223,58 @@ def test_spikes_in_takes_too_short_for_a_window_are_none():
         rep = {}
         out = clean.detect_spikes(pos, quat, valid, 0.045, 25.0, rep)
         assert out.shape == valid.shape and rep["spikes"] >= 0
+
+
+def test_pchip_on_local_knots_with_gaps_at_both_ends_and_one_sample_apart_is_the_full_pchip():
+    from scipy.interpolate import PchipInterpolator
+    r = np.random.default_rng(9)
+    F = 600
+    y_all = np.cumsum(r.normal(0, 0.01, (F, 3)), axis=0)
+    y_all[200:260] = 0.5                                  # flat stretch: zero slopes
+    for trial in range(30):
+        v = r.random(F) > r.choice([0.05, 0.3, 0.7])
+        v[[1, 3, F - 2]] = False                          # gaps in the first and last pieces
+        v[[0, 2, F - 1]] = True
+        v[301:303] = [True, False]                        # two gaps one sample apart
+        v[300] = v[303] = False
+        good, miss = np.nonzero(v)[0], np.nonzero(~v)[0]
+        inner = miss[(miss > good[0]) & (miss < good[-1])]
+        want = PchipInterpolator(good, y_all[good], axis=0, extrapolate=False)(inner.astype(float))
+        np.testing.assert_array_equal(clean._pchip_at(good, y_all[good], inner), want)
+    for n in (2, 3, 4):                                   # very few knots
+        good = np.sort(r.choice(50, n, replace=False))
+        inner = np.setdiff1d(np.arange(good[0] + 1, good[-1]), good)
+        want = PchipInterpolator(good, y_all[good], axis=0, extrapolate=False)(inner.astype(float))
+        np.testing.assert_array_equal(clean._pchip_at(good, y_all[good], inner), want)
+
+
+def test_gap_runs_at_the_ends_and_of_a_dead_sensor_are_listed_in_time_order():
+    valid = np.ones((20, 3), bool)
+    valid[:3, 0] = False
+    valid[10:12, 0] = False
+    valid[19, 0] = False
+    valid[:, 1] = False
+    valid[5, 2] = False
+    k, a, n = clean._gap_runs(valid)
+    assert list(zip(k.tolist(), a.tolist(), n.tolist())) == [(0, 0, 3), (0, 10, 2), (0, 19, 1), (1, 0, 20), (2, 5, 1)]
+    np.testing.assert_array_equal(clean._mark_runs(valid.shape, k, a, n), ~valid)
+    assert not clean._mark_runs(valid.shape, k[:0], a[:0], n[:0]).any()
+
+
+def test_fill_gaps_report_skips_a_dead_sensor_and_flags_only_long_gaps():
+    r = np.random.default_rng(10)
+    F = 400
+    pos = np.cumsum(r.normal(0, 0.01, (F, 3, 3)), axis=0)
+    quat = Q.normalize(np.cumsum(r.normal(0, 0.05, (F, 3, 4)), axis=0))
+    valid = np.ones((F, 3), bool)
+    valid[:, 2] = False                                   # dead
+    valid[50:62, 0] = False                               # 12 frames at 30 Hz: short
+    valid[100:130, 1] = False                             # 30 frames: 1 s, long
+    valid[390:, 1] = False                                # trailing: held
+    rep = {}
+    p, q, long_gap = clean.fill_gaps(np.where(valid[..., None], pos, np.nan), np.where(valid[..., None], quat, np.nan),
+                                     valid, 30.0, 0.5, rep)
+    assert rep["gaps"] == 3 and rep["filled_records"] == 12 + 30 + 10
+    assert rep["long_gaps"] == [{"sensor": 1, "frame": 100, "frames": 30}] and rep["longest_gap_frames"] == 30
+    assert long_gap[100:130, 1].all() and long_gap.sum() == 30
+    assert np.isfinite(p[:, :2]).all() and np.all(p[390:, 1] == p[389, 1])
