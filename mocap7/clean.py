@@ -90,14 +90,14 @@ def _all_last(b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _last_valid_index(valid: np.ndarray) -> np.ndarray:
-    """For each (frame, sensor), the index of the last valid frame strictly before it (-1: none)."""
-    F = valid.shape[0]
-    idx = np.where(valid, np.arange(F)[:, None], -1)
-    prev = np.maximum.accumulate(idx, axis=0)
-    out = np.full_like(prev, -1)
-    out[1:] = prev[:-1]
-    return out
+def _resumptions(valid: np.ndarray):
+    """The valid samples that follow a dropout (including the first valid
+    sample of a sensor that starts invalid): arrays (frame, sensor, last valid
+    frame before it or -1), sensor by sensor in time order."""
+    k, a, n = _gap_runs(valid)
+    i = a + n
+    keep = i < valid.shape[0]
+    return i[keep], k[keep], a[keep] - 1
 
 
 def _parity(pos: np.ndarray, valid: np.ndarray):
@@ -107,23 +107,43 @@ def _parity(pos: np.ndarray, valid: np.ndarray):
     is negative (and that is nearer to minus it) is on the other branch: the
     device reported -p. Returns (sign (F, S) of +-1, flips (F, S) bool,
     segment id (F, S): stretches split by gaps of more than 3 missing
-    samples, across which the branch is not carried)."""
+    samples, across which the branch is not carried).
+
+    The last good sample is the frame before except after a dropout, so the
+    frames are compared with their neighbour and the few resumptions patched."""
     F, S, _ = pos.shape
-    prev = _last_valid_index(valid)
-    has_prev = prev >= 0
-    gap = np.arange(F)[:, None] - prev
-    new_seg = valid & (~has_prev | (gap > 4))
-    pp = _previous_good(pos, valid, prev)
-    # only samples that follow a good one in their stretch can flip; NaN (invalid) compares False
+    ri, rk, rp = _resumptions(valid)
+    first, long = rp < 0, (rp >= 0) & (ri - rp > 4)
+    new_seg = np.zeros((F, S), dtype=bool)
+    new_seg[:1] = valid[:1]
+    new_seg[ri[first | long], rk[first | long]] = True
     cont = valid & ~new_seg
-    dot = _dot3(pos, pp)
-    fi, fk = np.nonzero(cont & (dot < 0))
-    p, q = pos[fi, fk], pp[fi, fk]
     flip = np.zeros((F, S), dtype=bool)
-    flip[fi, fk] = Q.norm(p + q) < Q.norm(p - q)
-    parity = np.cumsum(flip, axis=0) % 2
+    if F > 1:
+        dot = _dot3(pos[1:], pos[:-1])                    # frame i + 1 against i
+        short = ~(first | long)
+        rs, ks, ps = ri[short], rk[short], rp[short]
+        dot[rs - 1, ks] = _dot3(pos[rs, ks], pos[ps, ks])
+        # invalid (NaN) compares False; the good sample before is the frame before ...
+        fi, fk = np.nonzero(cont[1:] & valid[:-1] & (dot < 0))
+        _branch_flips(pos, flip, fi + 1, fk, fi)
+        # ... or the one before a short dropout
+        turn = dot[rs - 1, ks] < 0
+        _branch_flips(pos, flip, rs[turn], ks[turn], ps[turn])
     seg = np.cumsum(new_seg, axis=0)
-    return np.where(parity == 1, -1.0, 1.0), flip, seg
+    return _odd_signs(flip), flip, seg
+
+
+def _branch_flips(pos: np.ndarray, flip: np.ndarray, i: np.ndarray, k: np.ndarray, before: np.ndarray) -> None:
+    """flip[i, k] = sample (i, k) is nearer to minus the good sample (before, k) than to it."""
+    p, q = pos[i, k], pos[before, k]
+    flip[i, k] = Q.norm(p + q) < Q.norm(p - q)
+
+
+def _odd_signs(flip: np.ndarray) -> np.ndarray:
+    """-1.0 where an odd number of flips happened up to and including the frame, else 1.0."""
+    odd = np.cumsum(flip, axis=0, dtype=np.int8) & 1      # wraps at 128, parity kept
+    return np.where(odd == 1, -1.0, 1.0)
 
 
 def _dot3(u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -131,18 +151,6 @@ def _dot3(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     out = u[..., 0] * v[..., 0]
     out += u[..., 1] * v[..., 1]
     out += u[..., 2] * v[..., 2]
-    return out
-
-
-def _previous_good(x: np.ndarray, valid: np.ndarray, prev: np.ndarray) -> np.ndarray:
-    """x at the last valid frame before each frame (`prev` from _last_valid_index),
-    NaN where there is none. Mostly the frame before: shift, then patch the rest."""
-    out = np.empty_like(x)
-    out[:1] = np.nan
-    out[1:] = x[:-1]
-    fi, fk = np.nonzero(~valid[:-1])
-    pi = prev[fi + 1, fk]
-    out[fi + 1, fk] = np.where((pi >= 0)[:, None], x[np.maximum(pi, 0), fk], np.nan)
     return out
 
 
@@ -463,12 +471,13 @@ def _pchip_at(x: np.ndarray, y: np.ndarray, xi: np.ndarray) -> np.ndarray:
 def _gap_runs(valid: np.ndarray):
     """The runs of invalid samples, sensor by sensor, in time order: arrays
     (sensor, first frame, length)."""
-    F, S = valid.shape
-    edges = np.diff(np.concatenate([np.zeros((1, S), dtype=np.int8), (~valid).astype(np.int8),
-                                    np.zeros((1, S), dtype=np.int8)]), axis=0)
-    ks, a = np.nonzero(edges.T == 1)
-    ke, b = np.nonzero(edges.T == -1)
-    return ks, a, b - a
+    first = ~valid
+    last = first.copy()
+    first[1:] &= valid[:-1]
+    last[:-1] &= valid[1:]
+    k, a = np.nonzero(first.T)
+    _, b = np.nonzero(last.T)
+    return k, a, b + 1 - a
 
 
 def _mark_runs(shape, sensor: np.ndarray, start: np.ndarray, length: np.ndarray) -> np.ndarray:
@@ -498,9 +507,8 @@ def clean(s: SensorStreams, *, smooth_hz: float | None = 6.0, max_fill_s: float 
     valid = drop_saturated(s, report)
     report["missing_records"] = int((~s.valid).sum())
     pos = np.where(valid[..., None], s.pos, np.nan)
-    quat = np.where(valid[..., None], s.quat, np.nan)
     pos = repair_hemisphere(pos, valid, list(s.sites), report)
-    quat = _sign_continuous(quat, valid)
+    quat = _sign_continuous(s.quat, valid)                 # invalid samples: NaN
     valid = detect_spikes(pos, quat, valid, spike_m, spike_deg, report)
     pos, quat, long_gap = fill_gaps(pos, quat, valid, s.rate_hz, max_fill_s, report)
     dead = ~np.any(valid, axis=0)
@@ -521,26 +529,24 @@ def _sign_continuous(q: np.ndarray, valid: np.ndarray) -> np.ndarray:
     The same as unrolling the forward-filled sequence (Q.unroll), whose filled
     samples never flip; invalid samples come back NaN."""
     F = q.shape[0]
-    out = np.where(valid[..., None], q, np.nan)
     if F < 2:
-        return out
-    prev = _last_valid_index(valid)
-    d = np.einsum("...i,...i->...", out[1:], _previous_good(out, valid, prev)[1:])
-    return _flip_where(out, (d < 0) & valid[1:] & (prev[1:] >= 0))
+        return np.where(valid[..., None], q, np.nan)
+    d = np.einsum("...i,...i->...", q[1:], q[:-1])        # frame i + 1 against i
+    ri, rk, rp = _resumptions(valid)
+    has = rp >= 0
+    d[ri[~has] - 1, rk[~has]] = 0.0                       # nothing before it: no flip
+    d[ri[has] - 1, rk[has]] = np.einsum("...i,...i->...", q[ri[has], rk[has]], q[rp[has], rk[has]])
+    sign = np.ones(valid.shape)
+    sign[1:] = _odd_signs((d < 0) & valid[1:])
+    return q * np.where(valid, sign, np.nan)[..., None]
 
 
 def _unroll(q: np.ndarray) -> np.ndarray:
     """Q.unroll along the frames (sign-continuous sequence), as one multiply."""
     if q.shape[0] < 2:
         return np.array(q, dtype=float)
-    return _flip_where(q, np.einsum("...i,...i->...", q[1:], q[:-1]) < 0)
-
-
-def _flip_where(q: np.ndarray, neg: np.ndarray) -> np.ndarray:
-    """Negate q[i] where an odd number of neg[:i] is set (neg (F-1, S): frame i+1 against i)."""
-    odd = (np.cumsum(neg, axis=0, dtype=np.int32) & 1).astype(bool)
     sign = np.ones(q.shape[:-1])
-    sign[1:][odd] = -1.0
+    sign[1:] = _odd_signs(np.einsum("...i,...i->...", q[1:], q[:-1]) < 0)
     return q * sign[..., None]
 
 

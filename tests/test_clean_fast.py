@@ -36,14 +36,20 @@ def test_ffill_with_a_leading_dropout_takes_the_first_valid_sample():
     np.testing.assert_array_equal(clean._ffill(x[:, 0], none), _ffill_reference(x[:, 0], none))
 
 
-def test_previous_good_across_a_dropout_is_the_last_valid_sample_or_nan():
-    r = np.random.default_rng(2)
+def _last_valid_reference(valid):
+    """For each (frame, sensor), the last valid frame strictly before it (-1: none)."""
+    idx = np.maximum.accumulate(np.where(valid, np.arange(valid.shape[0])[:, None], -1), axis=0)
+    return np.concatenate([np.full((1, valid.shape[1]), -1), idx[:-1]])
+
+
+def test_resumptions_after_a_leading_dropout_and_after_gaps_give_the_last_valid_sample():
     valid = _messy_valid()
-    x = r.standard_normal((400, 3, 4))
-    prev = clean._last_valid_index(valid)
-    got = clean._previous_good(x, valid, prev)
-    want = np.where((prev >= 0)[..., None], np.take_along_axis(x, np.maximum(prev, 0)[..., None], axis=0), np.nan)
-    np.testing.assert_array_equal(got, want)
+    i, k, p = clean._resumptions(valid)
+    prev = _last_valid_reference(valid)
+    fi, fk = np.nonzero(valid[1:] & ~valid[:-1])
+    want = sorted(zip(fk.tolist(), (fi + 1).tolist(), prev[fi + 1, fk].tolist()))
+    assert list(zip(k.tolist(), i.tolist(), p.tolist())) == want
+    assert want[0][0] == 0 and want[0][2] == -1              # the first valid sample of sensor 0
 
 
 def test_parity_flip_right_after_a_short_gap_matches_the_plain_formula():
@@ -57,7 +63,7 @@ def test_parity_flip_right_after_a_short_gap_matches_the_plain_formula():
     pos = np.where(valid[..., None], pos, np.nan)
     sign, flip, seg = clean._parity(pos, valid)
     # the plain formula: every sample against the gathered last good one
-    prev = clean._last_valid_index(valid)
+    prev = _last_valid_reference(valid)
     pp = np.nan_to_num(np.take_along_axis(pos, np.maximum(prev, 0)[..., None], axis=0))
     p = np.nan_to_num(pos)
     new_seg = valid & ((prev < 0) | (np.arange(F)[:, None] - prev > 4))
@@ -91,9 +97,11 @@ def test_sign_continuity_over_dropouts_equals_unrolling_the_filled_sequence():
     q = Q.normalize(np.cumsum(r.normal(0, 0.2, (F, S, 4)), axis=0))
     q *= np.where(r.random((F, S, 1)) < 0.4, -1.0, 1.0)
     q = np.where(valid[..., None], q, np.nan)
+    garbage = np.where(valid[..., None], q, -0.3)            # what an invalid sample holds does not matter
     filled = np.stack([_ffill_reference(q[:, k], valid[:, k]) for k in range(S)], 1)
     want = np.where(valid[..., None], Q.unroll(filled, axis=0), np.nan)
     np.testing.assert_array_equal(clean._sign_continuous(q, valid), want)
+    np.testing.assert_array_equal(clean._sign_continuous(garbage, valid), want)
     dead = np.zeros((F, S), bool)
     assert np.isnan(clean._sign_continuous(q, dead)).all()
 
