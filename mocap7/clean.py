@@ -29,7 +29,7 @@ from dataclasses import replace
 
 import numpy as np
 from scipy.interpolate import PchipInterpolator
-from scipy.signal import butter, sosfiltfilt
+from scipy.signal import butter, sosfilt, sosfilt_zi, sosfiltfilt
 
 from . import quat as Q
 from .streams import SensorStreams
@@ -498,6 +498,40 @@ def lowpass(x: np.ndarray, rate_hz: float, cutoff_hz: float | None, axis: int = 
     return sosfiltfilt(sos, x, axis=axis, padtype="odd", padlen=min(x.shape[axis] - 1, 3 * 15))
 
 
+def _lowpass_frames(arrays: list, rate_hz: float, cutoff_hz: float | None) -> list:
+    """lowpass(a, rate_hz, cutoff_hz) along the frames of each (F, ...) array, the
+    same numbers, in one filter pass over all their channels.
+
+    sosfiltfilt along axis 0 copies each array twice per pass to make its
+    channels rows; here the odd extension is written once straight into a
+    (channels, frames) block, which the two passes filter (sosfiltfilt's own
+    steps: initial state zi times the first sample, forward, then backward
+    from the last output). The results are views shaped like sosfiltfilt's."""
+    F = arrays[0].shape[0]
+    if cutoff_hz is None or cutoff_hz <= 0 or cutoff_hz >= 0.5 * rate_hz or F < 16:
+        return list(arrays)
+    sos = butter(2, cutoff_hz / (0.5 * rate_hz), output="sos")
+    n = min(F - 1, 3 * 15)
+    width = [int(np.prod(a.shape[1:])) for a in arrays]
+    ext = np.empty((sum(width), F + 2 * n))
+    r = 0
+    for a, c in zip(arrays, width):
+        x = a.reshape(F, c).T                             # (channels, frames) view
+        ext[r:r + c, n:n + F] = x
+        ext[r:r + c, :n] = 2 * x[:, :1] - x[:, n:0:-1]    # odd extension (scipy's odd_ext)
+        ext[r:r + c, n + F:] = 2 * x[:, -1:] - x[:, -2:-(n + 2):-1]
+        r += c
+    zi = sosfilt_zi(sos).reshape(sos.shape[0], 1, 2)
+    y, _ = sosfilt(sos, ext, axis=-1, zi=zi * ext[:, :1])
+    y, _ = sosfilt(sos, y[:, ::-1], axis=-1, zi=zi * y[:, -1:])
+    y = y[:, ::-1][:, n:n + F]
+    out, r = [], 0
+    for a, c in zip(arrays, width):
+        out.append(np.moveaxis(y[r:r + c].reshape(a.shape[1:] + (F,)), -1, 0))
+        r += c
+    return out
+
+
 def clean(s: SensorStreams, *, smooth_hz: float | None = 6.0, max_fill_s: float = 0.5,
           spike_m: float = 0.045, spike_deg: float = 25.0, report: dict | None = None):
     """The whole cleaning chain. Returns (cleaned SensorStreams with every
@@ -516,8 +550,8 @@ def clean(s: SensorStreams, *, smooth_hz: float | None = 6.0, max_fill_s: float 
     quat = _unroll(_finite(quat))
     pos = _finite(pos)
     if smooth_hz:
-        pos = lowpass(pos, s.rate_hz, smooth_hz)
-        quat = Q.normalize(lowpass(quat, s.rate_hz, smooth_hz))
+        pos, quat = _lowpass_frames([pos, quat], s.rate_hz, smooth_hz)
+        quat = Q.normalize(quat)
     report["smooth_hz"] = smooth_hz
     out = replace(s, pos=pos, quat=Q.normalize(quat + 0.0), valid=np.ones_like(valid))
     return out, report, long_gap

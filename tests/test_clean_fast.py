@@ -286,3 +286,21 @@ def test_fill_gaps_report_skips_a_dead_sensor_and_flags_only_long_gaps():
     assert rep["long_gaps"] == [{"sensor": 1, "frame": 100, "frames": 30}] and rep["longest_gap_frames"] == 30
     assert long_gap[100:130, 1].all() and long_gap.sum() == 30
     assert np.isfinite(p[:, :2]).all() and np.all(p[390:, 1] == p[389, 1])
+
+
+def test_lowpass_of_positions_and_quaternions_together_equals_each_alone_bit_for_bit():
+    r = np.random.default_rng(11)
+    for F in (16, 17, 46, 47, 500):                       # the odd extension shorter than 45 samples, then 45
+        pos = np.cumsum(r.normal(0, 0.01, (F, 7, 3)), axis=0)
+        quat = Q.normalize(np.cumsum(r.normal(0, 0.05, (F, 7, 4)), axis=0))
+        p, q = clean._lowpass_frames([pos, quat], 100.0, 6.0)
+        want_p, want_q = clean.lowpass(pos, 100.0, 6.0), clean.lowpass(quat, 100.0, 6.0)
+        np.testing.assert_array_equal(p, want_p)
+        np.testing.assert_array_equal(q, want_q)
+        # laid out like sosfiltfilt's result, so what follows (normalize) gives the same bits too
+        assert p.strides == want_p.strides and q.strides == want_q.strides
+        np.testing.assert_array_equal(Q.normalize(q), Q.normalize(want_q))
+    short = np.ones((15, 7, 3))
+    assert clean._lowpass_frames([short], 100.0, 6.0)[0] is short
+    assert clean._lowpass_frames([pos], 100.0, None)[0] is pos
+    assert clean._lowpass_frames([pos], 100.0, 60.0)[0] is pos          # above Nyquist: off
