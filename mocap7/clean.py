@@ -154,13 +154,19 @@ def _dot3(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out
 
 
-def _seg_choose(seg: np.ndarray, valid: np.ndarray, cost_keep: np.ndarray, cost_flip: np.ndarray) -> np.ndarray:
-    """Per stretch, +1 where keeping the branch costs less in sum, else -1 (per frame)."""
-    n = int(seg.max()) + 1 if seg.size else 1
-    ck = np.bincount(seg[valid], weights=np.nan_to_num(cost_keep[valid]), minlength=n)
-    cf = np.bincount(seg[valid], weights=np.nan_to_num(cost_flip[valid]), minlength=n)
-    choice = np.where(ck <= cf, 1.0, -1.0)
-    return np.where(valid, choice[seg], 1.0)
+def _seg_flips(seg: np.ndarray, valid: np.ndarray, cost_keep: np.ndarray, cost_flip: np.ndarray):
+    """Per stretch, keep the branch where keeping costs less in sum, else flip it.
+    Returns the (F,) bool frames to negate (valid frames of flipped stretches),
+    or None when no stretch flips. seg (F,) non-decreasing stretch ids."""
+    n = int(seg[-1]) + 1 if seg.size else 1
+    every = bool(valid.all())
+    sv = seg if every else seg[valid]
+    ck = np.bincount(sv, weights=_finite(cost_keep if every else cost_keep[valid]), minlength=n)
+    cf = np.bincount(sv, weights=_finite(cost_flip if every else cost_flip[valid]), minlength=n)
+    flipped = ~(ck <= cf)
+    if not flipped.any():
+        return None
+    return valid & flipped[seg]
 
 
 def repair_hemisphere(pos: np.ndarray, valid: np.ndarray, sites, report: dict) -> np.ndarray:
@@ -172,24 +178,28 @@ def repair_hemisphere(pos: np.ndarray, valid: np.ndarray, sites, report: dict) -
     the most decisive evidence: feet below the transmitter (it stands about
     1 m high), the head above it, the hip near head and feet, the chest and
     hands near the hip (a sensor right beside the transmitter is near the
-    hip on both branches, so the choice is summed over the whole stretch)."""
+    hip on both branches, so the choice is summed over the whole stretch).
+
+    Works on a sensor-major copy (S, F, 3), so each sensor is contiguous."""
     sign, flip, seg = _parity(pos, valid)
-    out = pos * sign[:, :, None]
+    P = _sensor_major(pos)
+    P *= np.ascontiguousarray(sign.T)[:, :, None]
+    vt, st = np.ascontiguousarray(valid.T), np.ascontiguousarray(seg.T)
     idx = {s: i for i, s in enumerate(sites)}
     resolved: dict[int, np.ndarray] = {}
 
     def fix(k, keep_cost, flip_cost):
-        g = _seg_choose(seg[:, k], valid[:, k], keep_cost, flip_cost)
-        if np.any(g < 0):
-            out[:, k] *= g[:, None]
-        resolved[k] = _ffill(out[:, k], valid[:, k]) if np.any(valid[:, k]) else out[:, k]
+        neg = _seg_flips(st[k], vt[k], keep_cost, flip_cost)
+        if neg is not None:
+            P[k][neg] *= -1.0
+        resolved[k] = _ffill(P[k], vt[k]) if vt[k].any() else P[k]
 
     for name in ("left_foot", "right_foot"):
         if name in idx:
-            z = out[:, idx[name], 2]
+            z = P[idx[name], :, 2]
             fix(idx[name], np.maximum(-z, 0), np.maximum(z, 0))     # feet: z > 0 (below)
     if "head" in idx:
-        z = out[:, idx["head"], 2]
+        z = P[idx["head"], :, 2]
         fix(idx["head"], np.maximum(z, 0), np.maximum(-z, 0))       # head: z < 0 (above)
 
     order = (("hip", ("head", "left_foot", "right_foot"), 1.0),
@@ -199,29 +209,54 @@ def repair_hemisphere(pos: np.ndarray, valid: np.ndarray, sites, report: dict) -
     for name, refs, reach in order:
         if name not in idx:
             continue
-        refs = [idx[r] for r in refs if r in idx and idx[r] in resolved and np.any(valid[:, idx[r]])]
+        refs = [idx[r] for r in refs if r in idx and idx[r] in resolved and vt[idx[r]].any()]
         if not refs:
             continue
         k = idx[name]
-        p = np.nan_to_num(out[:, k])
+        p = _finite_where(P[k], vt[k])
         ck = sum(np.maximum(Q.norm(p - resolved[r]) - reach, 0) for r in refs)
         cf = sum(np.maximum(Q.norm(p + resolved[r]) - reach, 0) for r in refs)   # |-p - r| = |p + r|
         fix(k, ck, cf)
     report["hemisphere_flips"] = int(flip.sum())
     # every stretch starts at a valid sample with its own id: the last id counts them
     report["hemisphere_stretches"] = int(seg[-1].sum()) if len(seg) else 0
+    return _frame_major(P)
+
+
+BLOCK = 4096
+
+
+def _sensor_major(x: np.ndarray) -> np.ndarray:
+    """(F, S, ...) -> a contiguous (S, F, ...) copy, transposed in blocks of frames that stay in cache."""
+    out = np.empty((x.shape[1], x.shape[0]) + x.shape[2:])
+    for b in range(0, x.shape[0], BLOCK):
+        out[:, b:b + BLOCK] = x[b:b + BLOCK].swapaxes(0, 1)
     return out
+
+
+def _frame_major(x: np.ndarray) -> np.ndarray:
+    """The inverse of _sensor_major: (S, F, ...) -> a contiguous (F, S, ...) copy."""
+    out = np.empty((x.shape[1], x.shape[0]) + x.shape[2:])
+    for b in range(0, x.shape[1], BLOCK):
+        out[b:b + BLOCK] = x[:, b:b + BLOCK].swapaxes(0, 1)
+    return out
+
+
+def _finite_where(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """What the costs read: np.nan_to_num(x) on the valid rows (x itself when those are finite)."""
+    return x if _all_last(np.isfinite(x))[valid].all() else np.nan_to_num(x)
 
 
 def _ffill(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Invalid samples take the last valid one (before the first: the first valid one).
     A copy; only the invalid samples are gathered (most samples are valid)."""
-    miss = np.nonzero(~valid)[0]
     out = x.copy()
-    if miss.size == 0:
-        return out
-    last = np.maximum.accumulate(np.where(valid, np.arange(x.shape[0]), -1))[miss]
-    out[miss] = x[np.where(last < 0, np.argmax(valid), last)]
+    good = np.flatnonzero(valid)
+    if good.size == 0:
+        out[:] = x[0]
+    elif good.size < valid.size:
+        miss = np.flatnonzero(~valid)
+        out[miss] = x[good[np.maximum(np.searchsorted(good, miss) - 1, 0)]]
     return out
 
 
@@ -287,8 +322,14 @@ def _bent(pos: np.ndarray, spike_m: float) -> np.ndarray | None:
     window; elsewhere the test cannot fire."""
     if not spike_m > 0 or pos.shape[0] < 3:
         return None
-    d2 = pos[2:] - 2.0 * pos[1:-1] + pos[:-2]
-    return ~(np.einsum("...i,...i->...", d2, d2) < (spike_m / SPIKE_BOUND) ** 2)
+    n = pos.shape[0] - 2
+    bent = np.empty((n,) + pos.shape[1:-1], dtype=bool)
+    bar = (spike_m / SPIKE_BOUND) ** 2
+    for b in range(0, n, BLOCK):                           # blocks: the temporaries stay in cache
+        e = min(b + BLOCK, n)
+        d2 = pos[b + 2:e + 2] - 2.0 * pos[b + 1:e + 1] + pos[b:e]
+        bent[b:e] = ~(np.einsum("...i,...i->...", d2, d2) < bar)   # NaN: test it
+    return bent
 
 
 def _bent_windows(valid: np.ndarray, bent: np.ndarray | None, L: int) -> np.ndarray:
@@ -392,8 +433,11 @@ def _orientation_spikes(quat: np.ndarray, valid: np.ndarray, spike_deg: float) -
         return out
     okq = valid[1:-1] & valid[:-2] & valid[2:]
     if spike_deg > 0:
-        dot = np.abs(np.einsum("...i,...i->...", quat[1:], quat[:-1]))    # frame i+1 against i
-        far = ~(dot >= np.cos(np.radians(TURN_MARGIN * spike_deg) / 2))  # NaN: test it
+        bar = np.cos(np.radians(TURN_MARGIN * spike_deg) / 2)
+        far = np.empty((F - 1,) + valid.shape[1:], dtype=bool)        # frame i+1 against i
+        for b in range(0, F - 1, BLOCK):
+            e = min(b + BLOCK, F - 1)
+            far[b:e] = ~(np.abs(np.einsum("...i,...i->...", quat[b + 1:e + 1], quat[b:e])) >= bar)   # NaN: test it
         okq &= far[:-1] & far[1:]
     i, k = np.nonzero(okq)
     q, qm, qn = (np.nan_to_num(quat[i + o, k]) for o in (1, 0, 2))
@@ -410,9 +454,14 @@ def fill_gaps(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, rate_hz: flo
 
     Returns filled pos, quat, and a (F, S) bool mask of samples in gaps longer
     than max_fill_s (bridged but flagged)."""
+    pos, quat = pos.copy(), quat.copy()
+    return pos, quat, _fill_in_place(pos, quat, valid, rate_hz, max_fill_s, report)
+
+
+def _fill_in_place(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, rate_hz: float, max_fill_s: float,
+                   report: dict) -> np.ndarray:
+    """fill_gaps writing into pos and quat; returns the long-gap mask."""
     F, S, _ = pos.shape
-    pos = pos.copy()
-    quat = quat.copy()
     filled = 0
     for k in range(S):
         v = valid[:, k]
@@ -426,7 +475,7 @@ def fill_gaps(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, rate_hz: flo
         filled += miss.size
         inner = miss[(miss > good[0]) & (miss < good[-1])]
         if nv >= 2 and inner.size:
-            pos[inner, k] = _pchip_at(good, pos[good, k], inner)
+            pos[inner, k] = _pchip_at(good, pos[:, k], inner)
         # before the first / after the last valid sample: hold
         before = miss[miss < good[0]]
         after = miss[miss > good[-1]]
@@ -451,21 +500,21 @@ def fill_gaps(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, rate_hz: flo
     report["long_gaps"] = [dict(sensor=int(k), frame=int(a), frames=int(n))
                            for k, a, n in zip(sensor[long], start[long], length[long])]
     report["longest_gap_frames"] = int(length.max()) if length.size else 0
-    return pos, quat, long_gap
+    return long_gap
 
 
-def _pchip_at(x: np.ndarray, y: np.ndarray, xi: np.ndarray) -> np.ndarray:
-    """PchipInterpolator(x, y, axis=0)(xi) for xi strictly inside x's range.
+def _pchip_at(good: np.ndarray, y: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """PchipInterpolator(good, y[good], axis=0)(xi) for frames xi strictly inside
+    the range of the (sorted) good frames.
 
     A PCHIP piece between two knots depends on those two knots and one more on
     each side (the slopes at a knot come from its neighbours; at the ends, from
     the two next knots), so only the knots around the pieces xi falls in are
     given to it: the same numbers, without the derivatives of every knot of a
     long take."""
-    n = x.size
-    piece = np.searchsorted(x, xi) - 1
-    knots = np.unique(np.clip(piece[:, None] + np.arange(-1, 3), 0, n - 1))
-    return PchipInterpolator(x[knots], y[knots], axis=0, extrapolate=False)(xi)
+    piece = np.searchsorted(good, xi) - 1
+    knots = good[np.unique(np.clip(piece[:, None] + np.arange(-1, 3), 0, good.size - 1))]
+    return PchipInterpolator(knots, y[knots], axis=0, extrapolate=False)(xi)
 
 
 def _gap_runs(valid: np.ndarray):
@@ -517,7 +566,8 @@ def _lowpass_frames(arrays: list, rate_hz: float, cutoff_hz: float | None) -> li
     r = 0
     for a, c in zip(arrays, width):
         x = a.reshape(F, c).T                             # (channels, frames) view
-        ext[r:r + c, n:n + F] = x
+        for b in range(0, F, BLOCK):                      # transposed in blocks that stay in cache
+            ext[r:r + c, n + b:n + min(b + BLOCK, F)] = x[:, b:b + BLOCK]
         ext[r:r + c, :n] = 2 * x[:, :1] - x[:, n:0:-1]    # odd extension (scipy's odd_ext)
         ext[r:r + c, n + F:] = 2 * x[:, -1:] - x[:, -2:-(n + 2):-1]
         r += c
@@ -544,7 +594,7 @@ def clean(s: SensorStreams, *, smooth_hz: float | None = 6.0, max_fill_s: float 
     pos = repair_hemisphere(pos, valid, list(s.sites), report)
     quat = _sign_continuous(s.quat, valid)                 # invalid samples: NaN
     valid = detect_spikes(pos, quat, valid, spike_m, spike_deg, report)
-    pos, quat, long_gap = fill_gaps(pos, quat, valid, s.rate_hz, max_fill_s, report)
+    long_gap = _fill_in_place(pos, quat, valid, s.rate_hz, max_fill_s, report)   # both are our own copies
     dead = ~np.any(valid, axis=0)
     report["dead_sensors"] = [s.sites[k] for k in np.nonzero(dead)[0]]
     quat = _unroll(_finite(quat))
@@ -553,7 +603,8 @@ def clean(s: SensorStreams, *, smooth_hz: float | None = 6.0, max_fill_s: float 
         pos, quat = _lowpass_frames([pos, quat], s.rate_hz, smooth_hz)
         quat = Q.normalize(quat)
     report["smooth_hz"] = smooth_hz
-    out = replace(s, pos=pos, quat=Q.normalize(quat + 0.0), valid=np.ones_like(valid))
+    np.add(quat, 0.0, out=quat)                            # -0.0 -> 0.0 (quat is our own array)
+    out = replace(s, pos=pos, quat=Q.normalize(quat), valid=np.ones_like(valid))
     return out, report, long_gap
 
 

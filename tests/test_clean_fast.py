@@ -248,12 +248,12 @@ def test_pchip_on_local_knots_with_gaps_at_both_ends_and_one_sample_apart_is_the
         good, miss = np.nonzero(v)[0], np.nonzero(~v)[0]
         inner = miss[(miss > good[0]) & (miss < good[-1])]
         want = PchipInterpolator(good, y_all[good], axis=0, extrapolate=False)(inner.astype(float))
-        np.testing.assert_array_equal(clean._pchip_at(good, y_all[good], inner), want)
+        np.testing.assert_array_equal(clean._pchip_at(good, y_all, inner), want)
     for n in (2, 3, 4):                                   # very few knots
         good = np.sort(r.choice(50, n, replace=False))
         inner = np.setdiff1d(np.arange(good[0] + 1, good[-1]), good)
         want = PchipInterpolator(good, y_all[good], axis=0, extrapolate=False)(inner.astype(float))
-        np.testing.assert_array_equal(clean._pchip_at(good, y_all[good], inner), want)
+        np.testing.assert_array_equal(clean._pchip_at(good, y_all, inner), want)
 
 
 def test_gap_runs_at_the_ends_and_of_a_dead_sensor_are_listed_in_time_order():
