@@ -90,14 +90,15 @@ def _all_last(b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _resumptions(valid: np.ndarray):
+def _resumptions(vt: np.ndarray):
     """The valid samples that follow a dropout (including the first valid
-    sample of a sensor that starts invalid): arrays (frame, sensor, last valid
-    frame before it or -1), sensor by sensor in time order."""
-    k, a, n = _gap_runs(valid)
+    sample of a sensor that starts invalid), from vt (S, F) sensor-major:
+    arrays (sensor, frame, last valid frame before it or -1), sensor by sensor
+    in time order."""
+    k, a, n = _gap_runs_rows(vt)
     i = a + n
-    keep = i < valid.shape[0]
-    return i[keep], k[keep], a[keep] - 1
+    keep = i < vt.shape[1]
+    return k[keep], i[keep], a[keep] - 1
 
 
 def _parity(pos: np.ndarray, valid: np.ndarray):
@@ -107,42 +108,51 @@ def _parity(pos: np.ndarray, valid: np.ndarray):
     is negative (and that is nearer to minus it) is on the other branch: the
     device reported -p. Returns (sign (F, S) of +-1, flips (F, S) bool,
     segment id (F, S): stretches split by gaps of more than 3 missing
-    samples, across which the branch is not carried).
+    samples, across which the branch is not carried). See _parity_rows."""
+    sign, flip, seg = _parity_rows(_sensor_major(pos), np.ascontiguousarray(valid.T))
+    return sign.T, flip.T, seg.T
+
+
+def _parity_rows(P: np.ndarray, vt: np.ndarray):
+    """_parity on sensor-major P (S, F, 3) and vt (S, F); returns (S, F) arrays.
 
     The last good sample is the frame before except after a dropout, so the
     frames are compared with their neighbour and the few resumptions patched."""
-    F, S, _ = pos.shape
-    ri, rk, rp = _resumptions(valid)
+    S, F = vt.shape
+    rk, ri, rp = _resumptions(vt)
     first, long = rp < 0, (rp >= 0) & (ri - rp > 4)
-    new_seg = np.zeros((F, S), dtype=bool)
-    new_seg[:1] = valid[:1]
-    new_seg[ri[first | long], rk[first | long]] = True
-    cont = valid & ~new_seg
-    flip = np.zeros((F, S), dtype=bool)
+    new_seg = np.zeros((S, F), dtype=bool)
+    new_seg[:, :1] = vt[:, :1]
+    new_seg[rk[first | long], ri[first | long]] = True
+    cont = vt & ~new_seg
+    flip = np.zeros((S, F), dtype=bool)
     if F > 1:
-        dot = _dot3(pos[1:], pos[:-1])                    # frame i + 1 against i
+        dot = np.empty((S, F - 1))                        # frame i + 1 against i
+        for b in range(0, F - 1, BLOCK):
+            e = min(b + BLOCK, F - 1)
+            dot[:, b:e] = _dot3(P[:, b + 1:e + 1], P[:, b:e])
         short = ~(first | long)
-        rs, ks, ps = ri[short], rk[short], rp[short]
-        dot[rs - 1, ks] = _dot3(pos[rs, ks], pos[ps, ks])
+        ks, rs, ps = rk[short], ri[short], rp[short]
+        dot[ks, rs - 1] = _dot3(P[ks, rs], P[ks, ps])
         # invalid (NaN) compares False; the good sample before is the frame before ...
-        fi, fk = np.nonzero(cont[1:] & valid[:-1] & (dot < 0))
-        _branch_flips(pos, flip, fi + 1, fk, fi)
+        fk, fi = np.nonzero(cont[:, 1:] & vt[:, :-1] & (dot < 0))
+        _branch_flips(P, flip, fk, fi + 1, fi)
         # ... or the one before a short dropout
-        turn = dot[rs - 1, ks] < 0
-        _branch_flips(pos, flip, rs[turn], ks[turn], ps[turn])
-    seg = np.cumsum(new_seg, axis=0)
-    return _odd_signs(flip), flip, seg
+        turn = dot[ks, rs - 1] < 0
+        _branch_flips(P, flip, ks[turn], rs[turn], ps[turn])
+    seg = np.cumsum(new_seg, axis=1)
+    return _odd_signs(flip, axis=1), flip, seg
 
 
-def _branch_flips(pos: np.ndarray, flip: np.ndarray, i: np.ndarray, k: np.ndarray, before: np.ndarray) -> None:
-    """flip[i, k] = sample (i, k) is nearer to minus the good sample (before, k) than to it."""
-    p, q = pos[i, k], pos[before, k]
-    flip[i, k] = Q.norm(p + q) < Q.norm(p - q)
+def _branch_flips(P: np.ndarray, flip: np.ndarray, k: np.ndarray, i: np.ndarray, before: np.ndarray) -> None:
+    """flip[k, i] = sample (k, i) is nearer to minus the good sample (k, before) than to it."""
+    p, q = P[k, i], P[k, before]
+    flip[k, i] = Q.norm(p + q) < Q.norm(p - q)
 
 
-def _odd_signs(flip: np.ndarray) -> np.ndarray:
+def _odd_signs(flip: np.ndarray, axis: int = 0) -> np.ndarray:
     """-1.0 where an odd number of flips happened up to and including the frame, else 1.0."""
-    odd = np.cumsum(flip, axis=0, dtype=np.int8) & 1      # wraps at 128, parity kept
+    odd = np.cumsum(flip, axis=axis, dtype=np.int8) & 1   # wraps at 128, parity kept
     return np.where(odd == 1, -1.0, 1.0)
 
 
@@ -178,18 +188,21 @@ def repair_hemisphere(pos: np.ndarray, valid: np.ndarray, sites, report: dict) -
     the most decisive evidence: feet below the transmitter (it stands about
     1 m high), the head above it, the hip near head and feet, the chest and
     hands near the hip (a sensor right beside the transmitter is near the
-    hip on both branches, so the choice is summed over the whole stretch).
+    hip on both branches, so the choice is summed over the whole stretch)."""
+    vt = np.ascontiguousarray(valid.T)
+    return _frame_major(_repair_rows(_sensor_major(pos), vt, sites, report))
 
-    Works on a sensor-major copy (S, F, 3), so each sensor is contiguous."""
-    sign, flip, seg = _parity(pos, valid)
-    P = _sensor_major(pos)
-    P *= np.ascontiguousarray(sign.T)[:, :, None]
-    vt, st = np.ascontiguousarray(valid.T), np.ascontiguousarray(seg.T)
+
+def _repair_rows(P: np.ndarray, vt: np.ndarray, sites, report: dict) -> np.ndarray:
+    """repair_hemisphere on a sensor-major (S, F, 3) copy P (changed in place and
+    returned) and vt (S, F): each sensor is contiguous."""
+    sign, flip, seg = _parity_rows(P, vt)
+    P *= sign[:, :, None]
     idx = {s: i for i, s in enumerate(sites)}
     resolved: dict[int, np.ndarray] = {}
 
     def fix(k, keep_cost, flip_cost):
-        neg = _seg_flips(st[k], vt[k], keep_cost, flip_cost)
+        neg = _seg_flips(seg[k], vt[k], keep_cost, flip_cost)
         if neg is not None:
             P[k][neg] *= -1.0
         resolved[k] = _ffill(P[k], vt[k]) if vt[k].any() else P[k]
@@ -219,18 +232,22 @@ def repair_hemisphere(pos: np.ndarray, valid: np.ndarray, sites, report: dict) -
         fix(k, ck, cf)
     report["hemisphere_flips"] = int(flip.sum())
     # every stretch starts at a valid sample with its own id: the last id counts them
-    report["hemisphere_stretches"] = int(seg[-1].sum()) if len(seg) else 0
-    return _frame_major(P)
+    report["hemisphere_stretches"] = int(seg[:, -1].sum()) if seg.shape[1] else 0
+    return P
 
 
 BLOCK = 4096
 
 
-def _sensor_major(x: np.ndarray) -> np.ndarray:
-    """(F, S, ...) -> a contiguous (S, F, ...) copy, transposed in blocks of frames that stay in cache."""
+def _sensor_major(x: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """(F, S, ...) -> a contiguous (S, F, ...) copy, transposed in blocks of frames
+    that stay in cache; with valid (F, S), NaN where invalid."""
     out = np.empty((x.shape[1], x.shape[0]) + x.shape[2:])
     for b in range(0, x.shape[0], BLOCK):
-        out[:, b:b + BLOCK] = x[b:b + BLOCK].swapaxes(0, 1)
+        blk = x[b:b + BLOCK]
+        if valid is not None:
+            blk = np.where(valid[b:b + BLOCK].reshape(blk.shape[:2] + (1,) * (x.ndim - 2)), blk, np.nan)
+        out[:, b:b + BLOCK] = blk.swapaxes(0, 1)
     return out
 
 
@@ -518,14 +535,19 @@ def _pchip_at(good: np.ndarray, y: np.ndarray, xi: np.ndarray) -> np.ndarray:
 
 
 def _gap_runs(valid: np.ndarray):
-    """The runs of invalid samples, sensor by sensor, in time order: arrays
-    (sensor, first frame, length)."""
-    first = ~valid
+    """The runs of invalid samples of valid (F, S), sensor by sensor, in time
+    order: arrays (sensor, first frame, length)."""
+    return _gap_runs_rows(valid.T)
+
+
+def _gap_runs_rows(vt: np.ndarray):
+    """_gap_runs of a sensor-major vt (S, F)."""
+    first = ~vt
     last = first.copy()
-    first[1:] &= valid[:-1]
-    last[:-1] &= valid[1:]
-    k, a = np.nonzero(first.T)
-    _, b = np.nonzero(last.T)
+    first[:, 1:] &= vt[:, :-1]
+    last[:, :-1] &= vt[:, 1:]
+    k, a = np.nonzero(first)
+    _, b = np.nonzero(last)
     return k, a, b + 1 - a
 
 
@@ -590,8 +612,8 @@ def clean(s: SensorStreams, *, smooth_hz: float | None = 6.0, max_fill_s: float 
     s = uniform_clock(s, report)
     valid = drop_saturated(s, report)
     report["missing_records"] = int((~s.valid).sum())
-    pos = np.where(valid[..., None], s.pos, np.nan)
-    pos = repair_hemisphere(pos, valid, list(s.sites), report)
+    vt = np.ascontiguousarray(valid.T)
+    pos = _frame_major(_repair_rows(_sensor_major(s.pos, valid), vt, list(s.sites), report))   # invalid: NaN
     quat = _sign_continuous(s.quat, valid)                 # invalid samples: NaN
     valid = detect_spikes(pos, quat, valid, spike_m, spike_deg, report)
     long_gap = _fill_in_place(pos, quat, valid, s.rate_hz, max_fill_s, report)   # both are our own copies
@@ -617,7 +639,7 @@ def _sign_continuous(q: np.ndarray, valid: np.ndarray) -> np.ndarray:
     if F < 2:
         return np.where(valid[..., None], q, np.nan)
     d = np.einsum("...i,...i->...", q[1:], q[:-1])        # frame i + 1 against i
-    ri, rk, rp = _resumptions(valid)
+    rk, ri, rp = _resumptions(valid.T)
     has = rp >= 0
     d[ri[~has] - 1, rk[~has]] = 0.0                       # nothing before it: no flip
     d[ri[has] - 1, rk[has]] = np.einsum("...i,...i->...", q[ri[has], rk[has]], q[rp[has], rk[has]])

@@ -44,7 +44,7 @@ def _last_valid_reference(valid):
 
 def test_resumptions_after_a_leading_dropout_and_after_gaps_give_the_last_valid_sample():
     valid = _messy_valid()
-    i, k, p = clean._resumptions(valid)
+    k, i, p = clean._resumptions(np.ascontiguousarray(valid.T))
     prev = _last_valid_reference(valid)
     fi, fk = np.nonzero(valid[1:] & ~valid[:-1])
     want = sorted(zip(fk.tolist(), (fi + 1).tolist(), prev[fi + 1, fk].tolist()))
