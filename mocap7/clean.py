@@ -71,10 +71,16 @@ def uniform_clock(s: SensorStreams, report: dict, min_gap_s: float = 0.25) -> Se
 
 
 def drop_saturated(s: SensorStreams, report: dict) -> np.ndarray:
-    fs = s.full_scale_m
-    sat = _any3(np.abs(s.pos) >= fs * (1 - 1e-3)) & s.valid
+    bar = s.full_scale_m * (1 - 1e-3)
+    sat = np.empty(s.valid.shape, dtype=bool)
+    finite = np.empty(s.valid.shape, dtype=bool)
+    for b in range(0, s.pos.shape[0], BLOCK):             # blocks: the temporaries stay in cache
+        p, q = s.pos[b:b + BLOCK], s.quat[b:b + BLOCK]
+        sat[b:b + BLOCK] = _any3(np.abs(p) >= bar)
+        finite[b:b + BLOCK] = _all_last(np.isfinite(p)) & _all_last(np.isfinite(q))
+    sat &= s.valid
     report["saturated"] = int(sat.sum())
-    return s.valid & ~sat & _all_last(np.isfinite(s.pos)) & _all_last(np.isfinite(s.quat))
+    return s.valid & ~sat & finite
 
 
 def _any3(b: np.ndarray) -> np.ndarray:
