@@ -232,14 +232,25 @@ def _repair_rows(P: np.ndarray, vt: np.ndarray, sites, report: dict) -> np.ndarr
         if not refs:
             continue
         k = idx[name]
-        p = _finite_where(P[k], vt[k])
-        ck = sum(np.maximum(Q.norm(p - resolved[r]) - reach, 0) for r in refs)
-        cf = sum(np.maximum(Q.norm(p + resolved[r]) - reach, 0) for r in refs)   # |-p - r| = |p + r|
-        fix(k, ck, cf)
+        fix(k, *_reach_costs(_finite_where(P[k], vt[k]), [resolved[r] for r in refs], reach))
     report["hemisphere_flips"] = int(flip.sum())
     # every stretch starts at a valid sample with its own id: the last id counts them
     report["hemisphere_stretches"] = int(seg[:, -1].sum()) if seg.shape[1] else 0
     return P
+
+
+def _reach_costs(p: np.ndarray, refs: list, reach: float):
+    """Per frame, the (keep, flip) costs of sensor positions p (F, 3) against the
+    resolved reference sensors: sum over refs of max(|p - r| - reach, 0), and the
+    same for -p (|-p - r| = |p + r|). In blocks of frames that stay in cache."""
+    F = p.shape[0]
+    keep, flip = np.empty(F), np.empty(F)
+    for b in range(0, F, 4 * BLOCK):
+        e = min(b + 4 * BLOCK, F)
+        pb = p[b:e]
+        keep[b:e] = sum(np.maximum(Q.norm(pb - r[b:e]) - reach, 0) for r in refs)
+        flip[b:e] = sum(np.maximum(Q.norm(pb + r[b:e]) - reach, 0) for r in refs)
+    return keep, flip
 
 
 BLOCK = 4096
@@ -625,7 +636,7 @@ def clean(s: SensorStreams, *, smooth_hz: float | None = 6.0, max_fill_s: float 
     long_gap = _fill_in_place(pos, quat, valid, s.rate_hz, max_fill_s, report)   # both are our own copies
     dead = ~np.any(valid, axis=0)
     report["dead_sensors"] = [s.sites[k] for k in np.nonzero(dead)[0]]
-    quat = _unroll(_finite(quat))
+    quat = _unroll_finite(quat)
     pos = _finite(pos)
     if smooth_hz:
         pos, quat = _lowpass_frames([pos, quat], s.rate_hz, smooth_hz)
@@ -660,6 +671,21 @@ def _unroll(q: np.ndarray) -> np.ndarray:
         return np.array(q, dtype=float)
     sign = np.ones(q.shape[:-1])
     sign[1:] = _odd_signs(np.einsum("...i,...i->...", q[1:], q[:-1]) < 0)
+    return q * sign[..., None]
+
+
+def _unroll_finite(q: np.ndarray) -> np.ndarray:
+    """_unroll(np.nan_to_num(q)). A non-finite component makes the dot product
+    of each pair it is in non-finite, so finite dot products (the ones the
+    unroll needs) show that q needs no nan_to_num."""
+    if q.shape[0] < 2:
+        return _unroll(_finite(q))
+    d = np.einsum("...i,...i->...", q[1:], q[:-1])
+    if not np.isfinite(d).all():
+        q = np.nan_to_num(q)
+        d = np.einsum("...i,...i->...", q[1:], q[:-1])
+    sign = np.ones(q.shape[:-1])
+    sign[1:] = _odd_signs(d < 0)
     return q * sign[..., None]
 
 

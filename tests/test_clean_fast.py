@@ -7,7 +7,7 @@ import numpy as np
 
 from mocap7 import clean
 from mocap7 import quat as Q
-from mocap7.streams import SITES
+from mocap7.streams import SITES, SensorStreams
 
 
 def _messy_valid(F=400, S=3, seed=0):
@@ -304,3 +304,55 @@ def test_lowpass_of_positions_and_quaternions_together_equals_each_alone_bit_for
     assert clean._lowpass_frames([short], 100.0, 6.0)[0] is short
     assert clean._lowpass_frames([pos], 100.0, None)[0] is pos
     assert clean._lowpass_frames([pos], 100.0, 60.0)[0] is pos          # above Nyquist: off
+
+
+def test_reach_costs_over_several_blocks_match_the_whole_array_formula():
+    r = np.random.default_rng(12)
+    F = 4 * clean.BLOCK * 2 + 123                         # several blocks and a partial one
+    p = r.normal(0, 1, (F, 3))
+    refs = [r.normal(0, 1, (F, 3)) for _ in range(3)]
+    keep, flip = clean._reach_costs(p, refs, 0.9)
+    np.testing.assert_array_equal(keep, sum(np.maximum(Q.norm(p - x) - 0.9, 0) for x in refs))
+    np.testing.assert_array_equal(flip, sum(np.maximum(Q.norm(-p - x) - 0.9, 0) for x in refs))
+
+
+def test_unroll_of_quaternions_with_nan_inf_or_huge_values_is_unroll_of_nan_to_num():
+    r = np.random.default_rng(13)
+    q = Q.normalize(r.normal(size=(300, 3, 4)))
+    cases = [q.copy() for _ in range(4)]
+    cases[1][:, 2] = np.nan                               # a dead sensor
+    cases[2][17, 0, 1] = np.inf
+    cases[3][40:42, 1] = 1e200                            # finite, but their dot product overflows
+    for c in cases:
+        np.testing.assert_array_equal(clean._unroll_finite(c), Q.unroll(np.nan_to_num(c), axis=0))
+    np.testing.assert_array_equal(clean._unroll_finite(cases[1][:1]), np.nan_to_num(cases[1][:1]))
+
+
+def test_sensor_major_round_trip_with_a_partial_last_block_and_the_invalid_mask():
+    r = np.random.default_rng(14)
+    F = clean.BLOCK * 2 + 7
+    x = r.normal(size=(F, 7, 3))
+    valid = r.random((F, 7)) > 0.1
+    P = clean._sensor_major(x, valid)
+    np.testing.assert_array_equal(P, np.where(valid[..., None], x, np.nan).transpose(1, 0, 2))
+    np.testing.assert_array_equal(clean._frame_major(clean._sensor_major(x)), x)
+    assert clean._frame_major(P).flags.c_contiguous
+
+
+def test_saturated_and_non_finite_samples_in_blocks_match_the_whole_array_masks():
+    r = np.random.default_rng(15)
+    F = clean.BLOCK + 50
+    fs = 144 * 0.0254
+    pos = r.uniform(-fs, fs, (F, 7, 3))
+    quat = Q.normalize(r.normal(size=(F, 7, 4)))
+    pos[r.integers(0, F, 30), r.integers(0, 7, 30), r.integers(0, 3, 30)] = fs
+    pos[5, 1, 2] = np.nan
+    quat[9, 3, 0] = np.inf
+    valid = r.random((F, 7)) > 0.05
+    s = SensorStreams(t=np.arange(F) / 100.0, pos=pos, quat=quat, valid=valid, rate_hz=100.0, full_scale_m=fs)
+    rep = {}
+    got = clean.drop_saturated(s, rep)
+    sat = np.any(np.abs(pos) >= fs * (1 - 1e-3), axis=-1) & valid
+    want = valid & ~sat & np.all(np.isfinite(pos), axis=-1) & np.all(np.isfinite(quat), axis=-1)
+    assert rep["saturated"] == int(sat.sum()) > 0
+    np.testing.assert_array_equal(got, want)
