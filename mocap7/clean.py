@@ -643,7 +643,7 @@ def clean(s: SensorStreams, *, smooth_hz: float | None = 6.0, max_fill_s: float 
         quat = Q.normalize(quat)
     report["smooth_hz"] = smooth_hz
     np.add(quat, 0.0, out=quat)                            # -0.0 -> 0.0 (quat is our own array)
-    out = replace(s, pos=pos, quat=Q.normalize(quat), valid=np.ones_like(valid))
+    out = replace(s, pos=pos, quat=_normalize_in_place(quat), valid=np.ones_like(valid))
     return out, report, long_gap
 
 
@@ -675,9 +675,10 @@ def _unroll(q: np.ndarray) -> np.ndarray:
 
 
 def _unroll_finite(q: np.ndarray) -> np.ndarray:
-    """_unroll(np.nan_to_num(q)). A non-finite component makes the dot product
-    of each pair it is in non-finite, so finite dot products (the ones the
-    unroll needs) show that q needs no nan_to_num."""
+    """_unroll(np.nan_to_num(q)), in place (q is overwritten). A non-finite
+    component makes the dot product of each pair it is in non-finite, so
+    finite dot products (the ones the unroll needs) show that q needs no
+    nan_to_num."""
     if q.shape[0] < 2:
         return _unroll(_finite(q))
     d = np.einsum("...i,...i->...", q[1:], q[:-1])
@@ -686,7 +687,13 @@ def _unroll_finite(q: np.ndarray) -> np.ndarray:
         d = np.einsum("...i,...i->...", q[1:], q[:-1])
     sign = np.ones(q.shape[:-1])
     sign[1:] = _odd_signs(d < 0)
-    return q * sign[..., None]
+    return np.multiply(q, sign[..., None], out=q)
+
+
+def _normalize_in_place(q: np.ndarray) -> np.ndarray:
+    """Q.normalize(q) written into q (the same operations, so the same numbers)."""
+    n = np.sqrt(np.einsum("...i,...i->...", q, q))[..., None]
+    return np.divide(q, np.where(n > 0, n, 1.0), out=q)
 
 
 def _finite(x: np.ndarray) -> np.ndarray:

@@ -324,7 +324,8 @@ def test_unroll_of_quaternions_with_nan_inf_or_huge_values_is_unroll_of_nan_to_n
     cases[2][17, 0, 1] = np.inf
     cases[3][40:42, 1] = 1e200                            # finite, but their dot product overflows
     for c in cases:
-        np.testing.assert_array_equal(clean._unroll_finite(c), Q.unroll(np.nan_to_num(c), axis=0))
+        want = Q.unroll(np.nan_to_num(c), axis=0)
+        np.testing.assert_array_equal(clean._unroll_finite(c.copy()), want)
     np.testing.assert_array_equal(clean._unroll_finite(cases[1][:1]), np.nan_to_num(cases[1][:1]))
 
 
@@ -356,3 +357,14 @@ def test_saturated_and_non_finite_samples_in_blocks_match_the_whole_array_masks(
     want = valid & ~sat & np.all(np.isfinite(pos), axis=-1) & np.all(np.isfinite(quat), axis=-1)
     assert rep["saturated"] == int(sat.sum()) > 0
     np.testing.assert_array_equal(got, want)
+
+
+def test_normalize_in_place_on_the_smoothed_layout_is_quat_normalize():
+    r = np.random.default_rng(16)
+    q = r.normal(size=(500, 7, 4))
+    q[3, 2] = 0.0                                         # a zero quaternion stays zero
+    _, view = clean._lowpass_frames([r.normal(size=(500, 7, 3)), q], 100.0, 6.0)
+    for x in (q, view, Q.normalize(view)):
+        want = Q.normalize(x)
+        got = clean._normalize_in_place(x.copy(order="K"))
+        np.testing.assert_array_equal(got, want)
