@@ -587,38 +587,53 @@ def lowpass(x: np.ndarray, rate_hz: float, cutoff_hz: float | None, axis: int = 
 
 
 def _lowpass_frames(arrays: list, rate_hz: float, cutoff_hz: float | None) -> list:
-    """lowpass(a, rate_hz, cutoff_hz) along the frames of each (F, ...) array, the
-    same numbers, in one filter pass over all their channels.
+    """lowpass(a, rate_hz, cutoff_hz) along the frames of each (F, ...) array: the
+    same numbers, with fewer copies.
 
     sosfiltfilt along axis 0 copies each array twice per pass to make its
-    channels rows; here the odd extension is written once straight into a
-    (channels, frames) block, which the two passes filter (sosfiltfilt's own
-    steps: initial state zi times the first sample, forward, then backward
-    from the last output). The results are views shaped like sosfiltfilt's."""
+    channels rows. Here a few channels at a time (a block of rows small enough
+    to be reused from the heap, not fresh pages) get the odd extension written
+    straight into (channels, frames) rows and sosfiltfilt's own steps: initial
+    state zi times the first sample, forward, then backward from the last
+    output. The results are views laid out like sosfiltfilt's."""
     F = arrays[0].shape[0]
     if cutoff_hz is None or cutoff_hz <= 0 or cutoff_hz >= 0.5 * rate_hz or F < 16:
         return list(arrays)
     sos = butter(2, cutoff_hz / (0.5 * rate_hz), output="sos")
+    zi = sosfilt_zi(sos).reshape(sos.shape[0], 1, 2)
     n = min(F - 1, 3 * 15)
     width = [int(np.prod(a.shape[1:])) for a in arrays]
-    ext = np.empty((sum(width), F + 2 * n))
+    y = np.empty((sum(width), F + 2 * n))                 # the backward pass's output (time reversed)
     r = 0
     for a, c in zip(arrays, width):
         x = a.reshape(F, c).T                             # (channels, frames) view
-        for b in range(0, F, BLOCK):                      # transposed in blocks that stay in cache
-            ext[r:r + c, n + b:n + min(b + BLOCK, F)] = x[:, b:b + BLOCK]
-        ext[r:r + c, :n] = 2 * x[:, :1] - x[:, n:0:-1]    # odd extension (scipy's odd_ext)
-        ext[r:r + c, n + F:] = 2 * x[:, -1:] - x[:, -2:-(n + 2):-1]
+        for j in range(0, c, LOWPASS_ROWS):
+            rows = x[j:j + LOWPASS_ROWS]
+            ext = _odd_extension_rows(rows, n)
+            fwd, _ = sosfilt(sos, ext, axis=-1, zi=zi * ext[:, :1])
+            y[r + j:r + j + rows.shape[0]], _ = sosfilt(sos, fwd[:, ::-1], axis=-1, zi=zi * fwd[:, -1:])
         r += c
-    zi = sosfilt_zi(sos).reshape(sos.shape[0], 1, 2)
-    y, _ = sosfilt(sos, ext, axis=-1, zi=zi * ext[:, :1])
-    y, _ = sosfilt(sos, y[:, ::-1], axis=-1, zi=zi * y[:, -1:])
     y = y[:, ::-1][:, n:n + F]
     out, r = [], 0
     for a, c in zip(arrays, width):
         out.append(np.moveaxis(y[r:r + c].reshape(a.shape[1:] + (F,)), -1, 0))
         r += c
     return out
+
+
+LOWPASS_ROWS = 7        # 7 rows of a 1-hour take at 100 Hz: 20 MB, under glibc's 32 MB mmap threshold
+
+
+def _odd_extension_rows(x: np.ndarray, n: int) -> np.ndarray:
+    """scipy's odd_ext(x, n, axis=-1) of (rows, frames) x as a new contiguous array
+    (x may be a transposed view: copied in blocks of frames that stay in cache)."""
+    F = x.shape[1]
+    ext = np.empty((x.shape[0], F + 2 * n))
+    for b in range(0, F, BLOCK):
+        ext[:, n + b:n + min(b + BLOCK, F)] = x[:, b:b + BLOCK]
+    ext[:, :n] = 2 * x[:, :1] - x[:, n:0:-1]
+    ext[:, n + F:] = 2 * x[:, -1:] - x[:, -2:-(n + 2):-1]
+    return ext
 
 
 def clean(s: SensorStreams, *, smooth_hz: float | None = 6.0, max_fill_s: float = 0.5,

@@ -368,3 +368,11 @@ def test_normalize_in_place_on_the_smoothed_layout_is_quat_normalize():
         want = Q.normalize(x)
         got = clean._normalize_in_place(x.copy(order="K"))
         np.testing.assert_array_equal(got, want)
+
+
+def test_odd_extension_of_transposed_rows_is_scipys_odd_ext():
+    from scipy.signal._arraytools import odd_ext
+    r = np.random.default_rng(17)
+    a = r.normal(size=(clean.BLOCK + 300, 3, 4)).reshape(-1, 12)
+    for n in (15, 45):
+        np.testing.assert_array_equal(clean._odd_extension_rows(a.T[2:9], n), odd_ext(a.T[2:9], n, axis=-1))
