@@ -22,6 +22,12 @@ Documented choices (docs/solve.md):
     the same way (no snapping) and flagged in the report;
   * smoothing: zero-phase Butterworth (order 2, forward-backward, so no lag)
     at `smooth_hz` (default 6 Hz for positions, same for orientations), or off.
+
+How (a 1-hour take is 2.5 M samples): every step works on whole arrays, in
+blocks of frames where temporaries would be as big as the take; the
+hemisphere step on a sensor-major copy; the spike tests only where they can
+fire; PCHIP only on the knots around the gaps. Each shortcut gives the same
+numbers, bit for bit, as the plain formula (tests/test_clean_fast.py).
 """
 from __future__ import annotations
 
@@ -33,6 +39,11 @@ from scipy.signal import butter, sosfilt, sosfilt_zi, sosfiltfilt
 
 from . import quat as Q
 from .streams import SensorStreams
+
+# frames per block where a step would otherwise make temporaries of the whole
+# take (a loop over blocks, never over frames): 4096 x 7 sensors x 4 doubles
+# stay in the CPU cache
+BLOCK = 4096
 
 
 def uniform_clock(s: SensorStreams, report: dict, min_gap_s: float = 0.25) -> SensorStreams:
@@ -253,9 +264,6 @@ def _reach_costs(p: np.ndarray, refs: list, reach: float):
     return keep, flip
 
 
-BLOCK = 4096
-
-
 def _sensor_major(x: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
     """(F, S, ...) -> a contiguous (S, F, ...) copy, transposed in blocks of frames
     that stay in cache; with valid (F, S), NaN where invalid."""
@@ -307,8 +315,8 @@ def detect_spikes(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, spike_m:
     Orientation: a sample further than `spike_deg` from both neighbours,
     beyond half the neighbours' own separation.
 
-    Both tests run only where they can fire (see _bent_windows and
-    _turned_samples): the few candidates are gathered and tested by the
+    Both tests run only where they can fire (see _bent and
+    _orientation_spikes): the few candidates are gathered and tested by the
     formulas above, so the result is that of testing every sample."""
     F = pos.shape[0]
     bad = np.zeros(valid.shape, dtype=bool)
