@@ -11,8 +11,8 @@ import os as _os
 import sys as _sys
 
 # The solve's matrix products are tiny (quaternion products are 4 x 4): threads
-# of numpy's BLAS only spin against the solve's own worker processes (measured:
-# the 1-hour IK 4.0 s with them, 1.7 s without). Unless the caller already
-# loaded numpy or chose a number, BLAS runs on one thread.
+# of numpy's BLAS buy nothing there and would compete with the solve's own
+# worker processes for the cores. Unless the caller already loaded numpy or
+# chose a number, BLAS runs on one thread.
 if "numpy" not in _sys.modules:
     _os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")

@@ -38,6 +38,9 @@ inv = conj  # for unit quaternions
 
 def _right_matrix(b: np.ndarray) -> np.ndarray:
     """M (..., 4, 4) with a * b == a @ M, for quaternions b (..., 4)."""
+    if b.ndim == 1:
+        w, x, y, z = b.tolist()
+        return np.array([[w, x, y, z], [-x, w, -z, y], [-y, z, w, -x], [-z, -y, x, w]])
     w, x, y, z = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
     return np.stack([np.stack([w, x, y, z], -1), np.stack([-x, w, -z, y], -1),
                      np.stack([-y, z, w, -x], -1), np.stack([-z, -y, x, w], -1)], -2)
@@ -45,6 +48,9 @@ def _right_matrix(b: np.ndarray) -> np.ndarray:
 
 def _left_matrix(a: np.ndarray) -> np.ndarray:
     """N (..., 4, 4) with a * b == b @ N, for quaternions a (..., 4)."""
+    if a.ndim == 1:
+        w, x, y, z = a.tolist()
+        return np.array([[w, x, y, z], [-x, w, z, -y], [-y, -z, w, x], [-z, y, -x, w]])
     w, x, y, z = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     return np.stack([np.stack([w, x, y, z], -1), np.stack([-x, w, z, -y], -1),
                      np.stack([-y, -z, w, x], -1), np.stack([-z, y, -x, w], -1)], -2)
@@ -112,6 +118,9 @@ def mul_inv(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _cross_matrix(c: np.ndarray) -> np.ndarray:
     """K (..., 3, 3) with u x c == u @ K, for vectors c (..., 3)."""
+    if c.ndim == 1:
+        x, y, z = c.tolist()
+        return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
     x, y, z = c[..., 0], c[..., 1], c[..., 2]
     o = np.zeros_like(x)
     return np.stack([np.stack([o, -z, y], -1), np.stack([z, o, -x], -1), np.stack([-y, x, o], -1)], -2)

@@ -453,6 +453,7 @@ def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep) 
             p_ankle, contact = _foot_lock(p_ankle, rate_hz)
             irep[f"{side}_foot_contact_fraction"] = round(float(contact.mean()), 4)
         tg[f"g_{side}_foot"], tg[f"p_{side}_ankle"] = g_foot, p_ankle
+        tg[f"pts_{side}_foot"] = tuple(_foot_points(character, side, gpos_T, grot_T))   # (not sliced per block)
     return tg
 
 
@@ -463,8 +464,8 @@ def _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T, irep) -> 
     roles = character.roles
     if opts.floor:
         for side in ("left", "right"):
-            tg[f"p_{side}_ankle"], lifted = _keep_above_floor(character, side, tg[f"g_{side}_foot"],
-                                                              tg[f"p_{side}_ankle"], gpos_T, grot_T)
+            tg[f"p_{side}_ankle"], lifted = _keep_above_floor(tg[f"g_{side}_foot"], tg[f"p_{side}_ankle"],
+                                                              tg[f"pts_{side}_foot"], grot_T[roles[f"{side}_foot"]])
             irep[f"{side}_foot_floor_lift_fraction"] = lifted
     r_leg = cal.ratios.get("leg", 1.0)
     r_sp = cal.ratios.get("spine", 1.0)
@@ -876,13 +877,10 @@ def _clamp_angle(q: np.ndarray, limit: float) -> np.ndarray:
     return np.where(over[..., None], Q.from_rotvec(rv * k[..., None]), q)
 
 
-def _keep_above_floor(character, side, g_foot, p_ankle, gpos_T, grot_T):
-    """Raise the ankle target where the foot would go through the floor.
-
-    The foot's lowest points (the toes joint, its end, and the heel below the
-    ankle at floor level in the T-pose) are carried by the foot's rotation;
-    where the lowest is below y = 0 the ankle rises by the difference.
-    Returns the ankle targets and the fraction of frames lifted."""
+def _foot_points(character, side, gpos_T, grot_T) -> np.ndarray:
+    """The foot's lowest points relative to the ankle in the T-pose (P, 3):
+    the heel below the ankle at floor level, the sole's corners of a glTF
+    model, the toes joint and its end."""
     r = character.roles
     sk = character.skeleton
     foot = r[f"{side}_foot"]
@@ -894,11 +892,21 @@ def _keep_above_floor(character, side, g_foot, p_ankle, gpos_T, grot_T):
         pts.append(gpos_T[toe] - gpos_T[foot])
         if toe in sk.end_sites:
             pts.append(gpos_T[toe] - gpos_T[foot] + Q.rotate(grot_T[toe], sk.end_sites[toe] * sk.units_m))
-    D = Q.mul(g_foot, Q.conj(grot_T[foot]))
+    return np.array(pts, dtype=float)
+
+
+def _keep_above_floor(g_foot, p_ankle, pts, grot_foot):
+    """Raise the ankle target where the foot would go through the floor.
+
+    The foot's lowest points (pts, _foot_points) are carried by the foot's
+    rotation (g_foot (F, 4), its T-pose global grot_foot (4,)); where the
+    lowest is below y = 0 the ankle rises by the difference.
+    Returns the ankle targets and the fraction of frames lifted."""
+    D = Q.mul(g_foot, Q.conj(grot_foot))
     # the heights of all the points at once: row 1 of D's rotation matrix times each point
     w, x, y, z = D[:, 0], D[:, 1], D[:, 2], D[:, 3]
     row_y = np.stack([2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)], axis=-1)
-    low = p_ankle[:, 1] + np.min(row_y @ np.array(pts, dtype=float).T, axis=-1)
+    low = p_ankle[:, 1] + np.min(row_y @ np.asarray(pts).T, axis=-1)
     # the world floor is at 0 (the character's floor was moved there by the calibration)
     lift = np.maximum(-low - FLOOR_TOLERANCE_M, 0.0)
     out = p_ankle.copy()
