@@ -70,13 +70,13 @@ def run_stages(take: str, out: str) -> dict:
     wpos, wquat = cal.to_world(cs.pos, cs.quat)
     t["calibrate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    rot, trans, _ = solve_ik(ch, cal, wpos, wquat, cs.rate_hz, opts)
+    rot, trans, irep = solve_ik(ch, cal, wpos, wquat, cs.rate_hz, opts)
     t["ik"] = time.perf_counter() - t0
     from mocap7.skeleton import Motion
     t0 = time.perf_counter()
     bvh.write(out, Motion(ch.skeleton, rot, trans, 1.0 / cs.rate_hz))
     t["write"] = time.perf_counter() - t0
-    return {"frames": int(s.frames), "rate_hz": float(s.rate_hz), "seconds": t,
+    return {"frames": int(s.frames), "rate_hz": float(s.rate_hz), "seconds": t, "ik_workers": irep.get("ik_workers", 1),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
             "bvh_mb": os.path.getsize(out) / 1e6}
 
@@ -86,6 +86,7 @@ def main() -> int:
     ap.add_argument("--minutes", type=float, default=60.0)
     ap.add_argument("--rate", type=float, default=100.0)
     ap.add_argument("--keep", action="store_true", help="keep the BVH written")
+    ap.add_argument("--repeat", type=int, default=3, help="measured runs (the fastest is reported)")
     ap.add_argument("--stages", metavar="TAKE", help=argparse.SUPPRESS)
     ap.add_argument("--build", metavar="TAKE", help=argparse.SUPPRESS)
     ap.add_argument("--out", default=os.path.join(HERE, "results"))
@@ -103,9 +104,16 @@ def main() -> int:
         # in its own process: the high-water mark of memory survives fork + exec
         subprocess.run([sys.executable, __file__, "--build", take, "--minutes", str(a.minutes),
                         "--rate", str(a.rate)], check=True)
-    # the measured run: a fresh process (peak memory is its own)
-    r = subprocess.run([sys.executable, __file__, "--stages", take], capture_output=True, text=True, check=True)
-    res = json.loads(r.stdout.strip().splitlines()[-1])
+    # the measured runs: each a fresh process (peak memory is its own); the fastest is
+    # reported, the others' totals beside it (other work on the machine only slows a run down)
+    load = os.getloadavg()[0]
+    runs = []
+    for _ in range(max(1, a.repeat)):
+        r = subprocess.run([sys.executable, __file__, "--stages", take], capture_output=True, text=True, check=True)
+        runs.append(json.loads(r.stdout.strip().splitlines()[-1]))
+    res = min(runs, key=lambda x: sum(x["seconds"].values()))
+    res["totals_of_runs_s"] = [round(sum(x["seconds"].values()), 3) for x in runs]
+    res["load_average_before"] = load
     # the end-to-end command a user runs
     t0 = time.perf_counter()
     subprocess.run([os.path.join(ROOT, ".venv", "bin", "mocap7"), "-q", "solve", take, "-o",
@@ -124,7 +132,10 @@ def main() -> int:
         lines.append(f"| {k.replace('_', ' ')} | {v:.2f} | {F / v:,.0f} |")
     lines.append(f"| **total** | **{total:.2f}** | **{F / total:,.0f}** |")
     lines.append(f"\nReal-time factor {res['realtime_factor']:.0f}x; peak memory {res['peak_rss_mb']:.0f} MB; "
-                 f"`mocap7 solve` end to end (process start to file closed): {res['cli_end_to_end_s']:.2f} s.\n")
+                 f"`mocap7 solve` end to end (process start to file closed): {res['cli_end_to_end_s']:.2f} s. "
+                 f"IK on {res.get('ik_workers', 1)} processes. Fastest of {len(runs)} runs "
+                 f"(totals {', '.join(f'{t:.2f}' for t in res['totals_of_runs_s'])} s; "
+                 f"load average {load:.2f} before).\n")
     md = "\n".join(lines) + "\n"
     os.makedirs(a.out, exist_ok=True)
     with open(os.path.join(a.out, "speed.md"), "w") as f:
