@@ -71,3 +71,27 @@ def test_ik_over_two_processes_equals_one():
     dots = np.abs(np.sum(two.motion.rotations * one.motion.rotations, axis=-1))
     np.testing.assert_allclose(dots, 1.0, atol=1e-12)
     np.testing.assert_allclose(two.motion.translations, one.motion.translations, atol=1e-12)
+
+
+def test_batch_worker_processes_keep_to_one_process(tmp_path, monkeypatch):
+    """A take solved in a batch worker never forks more processes (the batch
+    already fills the cores), even when it is long enough to be worth it."""
+    import json
+    import shutil
+
+    from mocap7 import batch
+    import mocap7.solve as S
+    monkeypatch.setattr(parallel, "MIN_FRAMES_PER_WORKER", 10)   # inherited by the forked pool
+    monkeypatch.setattr(S, "IK_BLOCK", 64)                       # several blocks to share
+    takes = []
+    for name in ("a", "b"):
+        takes.append(str(tmp_path / f"{name}.m7"))
+        shutil.copy(FIXTURES / "walk_normal.m7", takes[-1])
+    (tmp_path / "out").mkdir()
+    jobs = batch.plan(takes, str(tmp_path / "out"), "bvh")
+    for j in jobs:
+        j.report = j.output + ".report.json"
+    res = batch.run_batch(jobs, workers=2)
+    assert all(r["ok"] for r in res), res
+    for j in jobs:
+        assert json.load(open(j.report))["ik"]["ik_workers"] == 1
