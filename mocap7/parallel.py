@@ -72,6 +72,13 @@ def run_blocks(fn, blocks: list, workers: int, progress=None) -> list:
         return out
     # interleaved shares: block i goes to process i % workers (this one is 0)
     shares = [list(range(w, len(blocks), workers)) for w in range(workers)]
+    parent = os.getpid()
+
+    def child_run(i):
+        if os.getppid() != parent:                 # the parent is gone (killed): stop at once
+            os._exit(1)
+        return fn(blocks[i])
+
     children = []
     for w in range(1, workers):
         r, wfd = os.pipe()
@@ -80,7 +87,7 @@ def run_blocks(fn, blocks: list, workers: int, progress=None) -> list:
             os.close(r)
             code = 0
             try:
-                payload = pickle.dumps(("ok", [(i, fn(blocks[i])) for i in shares[w]]))
+                payload = pickle.dumps(("ok", [(i, child_run(i)) for i in shares[w]]))
             except BaseException:                  # noqa: BLE001 - reported to the parent
                 payload = pickle.dumps(("error", traceback.format_exc()))
                 code = 1

@@ -95,3 +95,45 @@ def test_batch_worker_processes_keep_to_one_process(tmp_path, monkeypatch):
     assert all(r["ok"] for r in res), res
     for j in jobs:
         assert json.load(open(j.report))["ik"]["ik_workers"] == 1
+
+
+def test_a_worker_stops_when_the_solve_is_killed(tmp_path):
+    """SIGKILL/SIGTERM to the solve: its forked worker notices at its next
+    block and exits instead of running on as an orphan."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    pids = tmp_path / "pids"
+    script = f"""
+import os, time
+from mocap7 import parallel
+def fn(i):
+    with open({str(pids)!r}, "a") as f:
+        f.write(str(os.getpid()) + "\\n")
+    time.sleep(0.1)
+    return i
+parallel.run_blocks(fn, list(range(200)), workers=2)
+"""
+    p = subprocess.Popen([sys.executable, "-c", script])
+    deadline = time.time() + 10
+    while time.time() < deadline:
+        seen = set(pids.read_text().split()) if pids.exists() else set()
+        if len(seen) >= 2:
+            break
+        time.sleep(0.05)
+    child = int((seen - {str(p.pid)}).pop())
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    deadline = time.time() + 5
+    while time.time() < deadline:
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    else:
+        os.kill(child, signal.SIGKILL)
+        raise AssertionError("the worker outlived the killed solve by 5 s")
