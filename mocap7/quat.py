@@ -107,8 +107,17 @@ def norm(v: np.ndarray) -> np.ndarray:
 
 
 def inv_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """conj(a) * b."""
-    return mul(conj(a), b)
+    """conj(a) * b (the conjugate folded into the product's signs)."""
+    if a.ndim == 1 or b.ndim == 1 or _one_per_row(a, b) or _one_per_row(b, a):
+        return mul(conj(a), b)
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = aw * bw + ax * bx + ay * by + az * bz
+    out[..., 1] = aw * bx - ax * bw - ay * bz + az * by
+    out[..., 2] = aw * by + ax * bz - ay * bw - az * bx
+    out[..., 3] = aw * bz - ax * by + ay * bx - az * bw
+    return out
 
 
 def mul_inv(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -389,7 +389,6 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
     alloc = parallel.shared_empty if workers > 1 else np.empty
     loc = alloc((F, sk.n, 4))
     trans = alloc((F, sk.n, 3))
-    tpose = np.asarray(character.tpose, dtype=float)
     tpose_m = _tpose_m(character)
 
     # the swivel's cost is smoothed along time: each block is solved with a margin of
@@ -400,9 +399,6 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
     def run(ab):
         a, b = ab
         a0, b0 = max(0, a - margin), min(F, b + margin)
-        # joints the IK leaves alone keep their T-pose rotation and offset
-        loc[a:b] = tpose
-        trans[a:b] = sk.offsets
         sub = {k: (v[a0:b0] if isinstance(v, np.ndarray) else v) for k, v in tg.items()}
         return _ik_block(character, cal, sub, opts, chest_ok, loc[a:b], trans[a:b], tpose_m,
                          keep=slice(a - a0, b - a0), box=box)
@@ -546,7 +542,7 @@ def _ik_block(character, cal, tg, opts, chest_ok, loc, trans, tpose_m=None, keep
         p_c = None
     _bend_chain(sk, hips, chest, D_h, D_c, grot_T, gpos_T, kin, p_c, irep, "spine")
     # the head in human range of the chest (the neck chain shares what is left)
-    D_head = Q.mul(D_c, _clamp_angle(Q.mul(Q.conj(D_c), D_head), np.radians(NECK_LIMIT_DEG)))
+    D_head = Q.mul(D_c, _clamp_angle(Q.inv_mul(D_c, D_head), np.radians(NECK_LIMIT_DEG)))
     _bend_chain(sk, chest, head, D_c, D_head, grot_T, gpos_T, kin, p_head, irep, "neck")
     # everything else hanging off the trunk keeps its T-pose locals until solved
     # ---- limbs: the hands' targets (retargeted about the shoulders), the clavicles, then all four limbs at once
@@ -699,11 +695,13 @@ class _Kin:
         self._drop(j)
 
     def write_into(self, loc, trans, um, keep=slice(None)):
-        """The locals and translations set in this block, frames `keep`, into
-        loc (frames, J, 4) and trans (frames, J, 3, in units of um metres); the
-        others are left."""
-        for j, q in self.L.items():
-            loc[:, j] = q[keep] if q.ndim > 1 else q
+        """The locals and translations of this block, frames `keep`, into loc
+        (frames, J, 4) and trans (frames, J, 3, in units of um metres): the
+        joints the IK set, and the T-pose for the others."""
+        for j in range(self.sk.n):
+            q = self.L.get(j)
+            loc[:, j] = self.tl[j] if q is None else (q[keep] if q.ndim > 1 else q)
+        trans[:] = self.sk.offsets                      # the offsets, in the character units
         for j, t in self.T.items():
             trans[:, j] = (t[keep] if t.ndim > 1 else t) / um
 
@@ -826,7 +824,7 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach, box=1):
         # the lower bone takes a share of the end's twist about it (forearm pronation)
         # (the twist of W about the bone has half angle atan2(v . axis, w), taken the short way;
         # its share is the same turn scaled)
-        W = Q.mul(Q.conj(D2[tw]), D_end[tw])
+        W = Q.inv_mul(D2[tw], D_end[tw])
         ax = dir2_T[tw][:, None]
         t, w0 = Q.dot(W[..., 1:], ax), W[..., 0]
         half = np.where(np.hypot(t, w0) > 1e-9, np.arctan2(t * np.sign(w0 + 1e-300), np.abs(w0)), 0.0)
@@ -841,7 +839,7 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach, box=1):
     kin.set_globals(B, Q.mul(D2, grot_T[B][:, None]))
     limit = np.radians(np.array([WRIST_LIMIT_DEG if k == "arm" else ANKLE_LIMIT_DEG for k in kinds]))[:, None]
     # wrist / ankle in human range: the end's rotation relative to the bone above, from the T-pose
-    rel = _clamp_angle(Q.mul(Q.conj(D2), D_end), limit)
+    rel = _clamp_angle(Q.inv_mul(D2, D_end), limit)
     g_c = Q.mul(Q.mul(D2, rel), grot_T[C][:, None])
     under = [b in sk.chain(c) for b, c in zip(B, C)]
     for i in range(len(limbs)):
@@ -957,7 +955,7 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
     b = Q.cross(u, a)
     mid, end, _, _, nrm = ik.two_bone(base, target, L1, L2, a, soft=soft, min_angle=np.radians(25))
     D2_0 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], end - mid, nrm)
-    W0 = Q.mul(Q.conj(D2_0), D_end)
+    W0 = Q.inv_mul(D2_0, D_end)
     up = Q.rotate(Q.conj(D2_0), u)
     P = Q.mul(np.concatenate([np.zeros(up.shape[:-1] + (1,)), up], axis=-1), W0)
     axes = np.stack([dir2_T, hinge_T, _unit(np.cross(dir2_T, hinge_T))], axis=-2)   # (n, 3, 3), rows
