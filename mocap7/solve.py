@@ -725,20 +725,21 @@ def _bend_chain(sk, top, bottom, D_top, D_bottom, grot_T, gpos_T, kin, target, i
     # slerp(D_top, D_bottom, w) for all joints at once: D_top exp(w log(D_top^-1 D_bottom))
     rv = Q.to_rotvec(Q.inv_mul(D_top, D_bottom))
     D = Q.mul(D_top, Q.from_rotvec(w[:, None, None] * rv))
-    kin.set_chain(chain, Q.mul(D, grot_T[chain][:, None]))
-    if target is None or len(chain) < 2:
-        return
-    # swing: rotate the joints above `bottom` about the first chain joint so bottom hits the target
-    first = chain[0]
-    cur = P[:, bottom] - P[:, first]
-    want = target - P[:, first]
-    rv = Q.to_rotvec(Q.between(cur, want))
-    ang = Q.norm(rv)
-    lim = np.radians(25.0)
-    S = Q.from_rotvec(rv * np.where(ang > lim, lim / np.maximum(ang, 1e-9), 1.0)[:, None])
-    irep[f"{name}_reach_swing_deg_mean"] = round(float(np.degrees(ang).mean()), 3)
-    g = np.stack([kin.G[:, j] for j in chain])
-    g[:-1] = Q.mul(S, g[:-1])
+    g = Q.mul(D, grot_T[chain][:, None])                   # the chain's globals (m, F, 4)
+    if target is not None and len(chain) >= 2:
+        # swing: rotate the joints above `bottom` about the first chain joint so bottom hits
+        # the target; bottom's position from the chain's globals and offsets (the first
+        # joint's own position does not depend on them)
+        first = chain[0]
+        p_first = P[:, first]
+        cur = np.sum(Q.rotate(g[:-1], kin.off_m[chain[1:]][:, None]), axis=0)
+        want = target - p_first
+        rv = Q.to_rotvec(Q.between(cur, want))
+        ang = Q.norm(rv)
+        lim = np.radians(25.0)
+        S = Q.from_rotvec(rv * np.where(ang > lim, lim / np.maximum(ang, 1e-9), 1.0)[:, None])
+        irep[f"{name}_reach_swing_deg_mean"] = round(float(np.degrees(ang).mean()), 3)
+        g[:-1] = Q.mul(S, g[:-1])
     kin.set_chain(chain, g)
 
 
