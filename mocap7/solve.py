@@ -943,9 +943,9 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
     frames, three passes) so that of two near-equal swivels the one that
     stays best wins and the choice does not flicker. phi is measured from a
     reference direction that turns with u; the average is taken in a frame
-    carried along by parallel transport (the reference's own turn from frame
-    to frame, accumulated), so it compares the same physical swivels even
-    where the reference spins (an arm pointing along it).
+    carried along (the reference's own turn from frame to frame, accumulated:
+    parallel transport for small steps), so it compares the same physical
+    swivels even where the reference spins (an arm pointing along it).
     Arrays are stacked limbs: base, target (n, F, 3), D_end (n, F, 4), L1, L2
     (n, 1), dir1_T, dir2_T, hinge_T (n, 3). Returns bend directions (n, F, 3)
     for two_bone."""
@@ -970,10 +970,11 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
                      0.5 * (na + ng), 0.5 * (na - ng), -nb])          # |v|^2 = sin^2(angle/2)
     shift = np.zeros(u.shape[:-1])
     if box > 1 and u.shape[-2] > 1:
-        # the reference's turn about u from frame to frame against the previous one carried
-        # over by the shortest rotation: phi_t + shift_t names the same swivel in every frame
-        carried = Q.rotate(Q.between(u[..., :-1, :], u[..., 1:, :]), a[..., :-1, :])
-        turn = np.arctan2(Q.dot(Q.cross(carried, a[..., 1:, :]), u[..., 1:, :]), Q.dot(carried, a[..., 1:, :]))
+        # the reference's turn about u from frame to frame: the previous reference projected
+        # on this frame's plane, against this one (equal to carrying it over by the shortest
+        # rotation but for the square of u's step): phi_t + shift_t names the same swivel
+        ap = a[..., :-1, :]
+        turn = np.arctan2(-Q.dot(ap, b[..., 1:, :]), Q.dot(ap, a[..., 1:, :]))
         shift[..., 1:] = np.cumsum(turn, axis=-1)
         cs_, sn_ = np.cos(shift), np.sin(shift)
         for i in (1, 4):     # B cos(phi) + C sin(phi) with phi = psi - shift, as functions of psi
