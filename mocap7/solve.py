@@ -441,14 +441,16 @@ def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep) 
     r_leg = cal.ratios.get("leg", 1.0)
     irep["ratios"] = dict(cal.ratios)
     tg: dict = {"wpos": wpos, "wquat": wquat}
-    feet = _bones(cal, wpos, wquat, ["left_foot", "right_foot"])
+    sites = list(cal.sites)
     for side in ("left", "right"):
-        g_foot, p_ankle = feet[f"{side}_foot"]
-        p_ankle = p_ankle / r_leg
+        # the ankle: sensor - (sensor * mount^-1) offset = sensor - sensor (mount^-1 offset)
+        k = sites.index(f"{side}_foot")
+        c = Q.rotate(Q.conj(np.asarray(cal.mount_rot[k], dtype=float)), np.asarray(cal.mount_off[k], dtype=float))
+        p_ankle = (wpos[:, k] - Q.rotate(wquat[:, k], c)) / r_leg
         if opts.foot_lock:
             p_ankle, contact = _foot_lock(p_ankle, rate_hz)
             irep[f"{side}_foot_contact_fraction"] = round(float(contact.mean()), 4)
-        tg[f"g_{side}_foot"], tg[f"p_{side}_ankle"] = g_foot, p_ankle
+        tg[f"p_{side}_ankle"] = p_ankle
         tg[f"pts_{side}_foot"] = tuple(_foot_points(character, side, gpos_T, grot_T))   # (not sliced per block)
     return tg
 
@@ -458,15 +460,17 @@ def _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T, irep) -> 
     hands, the paper's normal vectors, the ankles kept above the floor (see
     _sensor_targets)."""
     roles = character.roles
+    r_leg = cal.ratios.get("leg", 1.0)
+    r_sp = cal.ratios.get("spine", 1.0)
+    sites = ["hip", "head", "left_hand", "right_hand", "left_foot", "right_foot"] + (["chest"] if chest_ok else [])
+    bones = _bones(cal, tg["wpos"], tg["wquat"], sites)
+    for side in ("left", "right"):
+        tg[f"g_{side}_foot"] = bones[f"{side}_foot"][0]
     if opts.floor:
         for side in ("left", "right"):
             tg[f"p_{side}_ankle"], lifted = _keep_above_floor(tg[f"g_{side}_foot"], tg[f"p_{side}_ankle"],
                                                               tg[f"pts_{side}_foot"], grot_T[roles[f"{side}_foot"]])
             irep[f"{side}_foot_floor_lift_fraction"] = lifted
-    r_leg = cal.ratios.get("leg", 1.0)
-    r_sp = cal.ratios.get("spine", 1.0)
-    sites = ["hip", "head", "left_hand", "right_hand"] + (["chest"] if chest_ok else [])
-    bones = _bones(cal, tg["wpos"], tg["wquat"], sites)
     tg["g_h"], tg["p_h_act"] = bones["hip"]
     tg["p_h"] = tg["p_h_act"] / r_leg
     tg["g_head"], p = bones["head"]
