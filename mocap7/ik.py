@@ -50,18 +50,7 @@ def two_bone(base: np.ndarray, target: np.ndarray, L1, L2,
     d = Q.norm(axis)
     u = axis / np.maximum(d, 1e-12)[..., None]
     L1 = np.asarray(L1, dtype=float)
-    L2 = np.asarray(L2, dtype=float)
-    dmax = L1 + L2
-    # the tightest fold allowed: interior angle >= min_angle
-    dmin = np.sqrt(np.maximum(L1 * L1 + L2 * L2 - 2 * L1 * L2 * np.cos(min_angle), 0.0))
-    dmin = np.maximum(dmin, np.abs(L1 - L2) + 1e-9)
-    de = soft_reach(d, dmax, soft)
-    de = np.maximum(de, dmin)
-    cos_psi = np.clip((L1 * L1 + L2 * L2 - de * de) / (2 * L1 * L2), -1.0, 1.0)
-    psi = np.arccos(cos_psi)
-    # angle at the base between the axis and the first segment
-    cos_a = np.clip((L1 * L1 + de * de - L2 * L2) / (2 * L1 * np.maximum(de, 1e-12)), -1.0, 1.0)
-    sin_a = np.sqrt(1.0 - cos_a * cos_a)
+    de, cos_a, sin_a, psi = reach_geometry(d, L1, L2, soft, min_angle)
     # bend direction perpendicular to the axis
     b = bend_dir - Q.dot(bend_dir, u)[..., None] * u
     bn = Q.norm(b)
@@ -76,7 +65,26 @@ def two_bone(base: np.ndarray, target: np.ndarray, L1, L2,
     b = b / np.maximum(bn, 1e-12)[..., None]
     mid = base + L1[..., None] * (cos_a[..., None] * u + sin_a[..., None] * b)
     end = base + de[..., None] * u
-    return mid, end, psi, d / dmax, Q.cross(b, u)
+    return mid, end, psi, d / (L1 + L2), Q.cross(b, u)
+
+
+def reach_geometry(d: np.ndarray, L1, L2, soft: float = 0.0, min_angle: float = 0.0):
+    """The triangle of a two-bone limb whose base and target are d apart
+    (see two_bone): the distance it reaches de (soft past full extension,
+    never folded tighter than min_angle), the cosine and sine of the angle
+    at the base between the base->target axis and the first bone, and the
+    interior angle psi at the middle joint."""
+    L1 = np.asarray(L1, dtype=float)
+    L2 = np.asarray(L2, dtype=float)
+    # the tightest fold allowed: interior angle >= min_angle
+    dmin = np.sqrt(np.maximum(L1 * L1 + L2 * L2 - 2 * L1 * L2 * np.cos(min_angle), 0.0))
+    dmin = np.maximum(dmin, np.abs(L1 - L2) + 1e-9)
+    de = np.maximum(soft_reach(d, L1 + L2, soft), dmin)
+    cos_psi = np.clip((L1 * L1 + L2 * L2 - de * de) / (2 * L1 * L2), -1.0, 1.0)
+    psi = np.arccos(cos_psi)
+    cos_a = np.clip((L1 * L1 + de * de - L2 * L2) / (2 * L1 * np.maximum(de, 1e-12)), -1.0, 1.0)
+    sin_a = np.sqrt(1.0 - cos_a * cos_a)
+    return de, cos_a, sin_a, psi
 
 
 def frame_rotation(a_from: np.ndarray, b_from: np.ndarray, a_to: np.ndarray, b_to: np.ndarray) -> np.ndarray:

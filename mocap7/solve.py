@@ -953,13 +953,17 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
     Arrays are stacked limbs: base, target (n, F, 3), D_end (n, F, 4), L1, L2
     (n, 1), dir1_T, dir2_T, hinge_T (n, 3). Returns bend directions (n, F, 3)
     for two_bone."""
-    u = _unit(target - base)
+    axis = target - base
+    d = Q.norm(axis)
+    u = axis / np.maximum(d, 1e-12)[..., None]
     a = Q.cross(u, np.array([0.0, 0.0, 1.0]))
     a = np.where(Q.norm(a)[..., None] < 1e-6, Q.cross(u, np.array([1.0, 0.0, 0.0])), a)
     a = _unit(a)
     b = Q.cross(u, a)
-    mid, end, _, _, nrm = ik.two_bone(base, target, L1, L2, a, soft=soft, min_angle=np.radians(25))
-    D2_0 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], end - mid, nrm)
+    # the limb bent towards a (phi = 0): the lower bone runs (de - L1 cos_a) u - L1 sin_a a
+    de, cos_a, sin_a, _ = ik.reach_geometry(d, L1, L2, soft, np.radians(25))
+    lower = (de - L1 * cos_a)[..., None] * u - (L1 * sin_a)[..., None] * a
+    D2_0 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], lower, Q.cross(a, u))
     W0 = Q.inv_mul(D2_0, D_end)
     up = Q.rotate(Q.conj(D2_0), u)
     P = Q.mul(np.concatenate([np.zeros(up.shape[:-1] + (1,)), up], axis=-1), W0)
