@@ -6,7 +6,8 @@ A long take's IK is the same computation on independent blocks of frames.
 values) and they write their results straight into arrays made with
 `shared_empty` (anonymous shared memory: no copies back). With one worker, or
 where forking is unsafe (not the main thread, a daemonic process, no fork on
-the platform), everything runs here, in order.
+the platform), everything runs here, in order; a fork that fails (no process
+to spare) leaves its share to this process.
 """
 from __future__ import annotations
 
@@ -54,7 +55,9 @@ def shared_empty(shape, dtype=float) -> np.ndarray:
 
 
 class WorkerError(RuntimeError):
-    """A block failed in a worker process (the message carries its traceback)."""
+    """A worker process died (a signal, the out-of-memory killer) or failed
+    with an error that does not pickle (the message is its last line).
+    Errors that pickle (the domain errors) are raised as themselves."""
 
 
 def run_blocks(fn, blocks: list, workers: int, progress=None) -> list:
@@ -80,17 +83,25 @@ def run_blocks(fn, blocks: list, workers: int, progress=None) -> list:
         return fn(blocks[i])
 
     children = []
+    mine = list(shares[0])
     for w in range(1, workers):
-        r, wfd = os.pipe()
-        pid = os.fork()
+        try:
+            r, wfd = os.pipe()
+            pid = os.fork()
+        except OSError:                            # no process to spare: its share runs here
+            mine += shares[w]
+            continue
         if pid == 0:                               # the child: its share, then the results on the pipe
             os.close(r)
             code = 0
             try:
                 payload = pickle.dumps(("ok", [(i, child_run(i)) for i in shares[w]]))
-            except BaseException:                  # noqa: BLE001 - reported to the parent
-                payload = pickle.dumps(("error", traceback.format_exc()))
+            except BaseException as e:             # noqa: BLE001 - reported to the parent
                 code = 1
+                try:
+                    payload = pickle.dumps(("error", e, traceback.format_exc()))
+                except Exception:                  # noqa: BLE001 - an exception that does not pickle
+                    payload = pickle.dumps(("error", None, traceback.format_exc()))
             with os.fdopen(wfd, "wb") as f:
                 f.write(payload)
             os._exit(code)
@@ -99,10 +110,10 @@ def run_blocks(fn, blocks: list, workers: int, progress=None) -> list:
     results: dict = {}
     error = None
     try:
-        for n, i in enumerate(shares[0]):
+        for n, i in enumerate(mine):
             results[i] = fn(blocks[i])
             if progress is not None:
-                progress(min(1.0, (n + 1) * workers / len(blocks)))
+                progress((n + 1) / len(mine))      # the workers keep about the same pace
     except BaseException as e:                     # noqa: BLE001 - children are reaped first
         error = e
     for pid, r in children:
@@ -110,11 +121,14 @@ def run_blocks(fn, blocks: list, workers: int, progress=None) -> list:
             data = f.read()
         os.waitpid(pid, 0)
         if error is None:
-            status, val = pickle.loads(data) if data else ("error", "a worker process died")
-            if status != "ok":
-                error = WorkerError(val.strip().splitlines()[-1] if val.strip() else "worker failed")
+            msg = pickle.loads(data) if data else ("error", None, "a worker process died")
+            if msg[0] == "ok":
+                results.update(dict(msg[1]))
+            elif isinstance(msg[1], Exception):
+                error = msg[1]                     # the worker's own error (a domain error stays one)
             else:
-                results.update(dict(val))
+                tb = msg[2].strip()
+                error = WorkerError(tb.splitlines()[-1] if tb else "a worker process failed")
     if error is not None:
         raise error
     return [results[i] for i in range(len(blocks))]

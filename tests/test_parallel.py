@@ -22,14 +22,39 @@ def test_children_write_into_shared_arrays_seen_by_the_parent():
     np.testing.assert_array_equal(out[:, 0], np.arange(10.0))
 
 
-def test_a_failing_block_in_a_child_is_an_error_not_a_hang():
+def test_a_failing_block_in_a_child_is_its_own_error_not_a_hang():
+    from mocap7.errors import DataError
+
     def fn(i):
         if i == 1:                                          # block 1 runs in the child (interleaved shares)
-            raise ValueError("bad block 1")
+            raise DataError("bad block 1")
         return i
 
-    with pytest.raises(parallel.WorkerError, match="bad block 1"):
+    with pytest.raises(DataError, match="bad block 1"):     # a domain error stays one (a clear line, its exit code)
         parallel.run_blocks(fn, [0, 1, 2, 3], workers=2)
+
+
+def test_a_worker_killed_by_a_signal_is_an_error():
+    import os
+    import signal
+
+    def fn(i):
+        if i == 1:
+            os.kill(os.getpid(), signal.SIGKILL)            # e.g. the kernel's out-of-memory killer
+        return i
+
+    with pytest.raises(parallel.WorkerError, match="died"):
+        parallel.run_blocks(fn, [0, 1, 2, 3], workers=2)
+
+
+def test_no_process_to_fork_runs_every_block_here(monkeypatch):
+    import os
+
+    def no_fork():
+        raise OSError("Resource temporarily unavailable")
+
+    monkeypatch.setattr(os, "fork", no_fork)
+    assert parallel.run_blocks(lambda b: b * 10, [0, 1, 2, 3], workers=2) == [0, 10, 20, 30]
 
 
 def test_a_failing_block_here_still_reaps_the_children():
