@@ -87,14 +87,17 @@ def reach_geometry(d: np.ndarray, L1, L2, soft: float = 0.0, min_angle: float = 
     return de, cos_a, sin_a, psi
 
 
-def frame_rotation(a_from: np.ndarray, b_from: np.ndarray, a_to: np.ndarray, b_to: np.ndarray) -> np.ndarray:
+def frame_rotation(a_from: np.ndarray, b_from: np.ndarray, a_to: np.ndarray, b_to: np.ndarray,
+                   orthonormal: bool = False) -> np.ndarray:
     """The rotation taking the frame spanned by (a_from, b_from) to the one by
     (a_to, b_to): a maps exactly onto a, b onto the part of b perpendicular
-    to a. All (..., 3), broadcasting; returns (..., 4).
+    to a. All (..., 3), broadcasting; returns (..., 4). orthonormal: a_to
+    and b_to are already unit and perpendicular (as two_bone's bone
+    directions and normal are).
 
     The quaternion of the target frame times the inverse of the source's
     (each from its orthonormal basis, quat.from_frame)."""
-    return Q.mul(Q.from_frame(a_to, b_to), Q.conj(Q.from_frame(a_from, b_from)))
+    return Q.mul(Q.from_frame(a_to, b_to, orthonormal), Q.conj(Q.from_frame(a_from, b_from)))
 
 
 def limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T, normal):

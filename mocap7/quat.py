@@ -197,15 +197,18 @@ def from_matrix(m: np.ndarray) -> np.ndarray:
     return q * np.where(q[..., :1] < 0, -1.0, 1.0)
 
 
-def from_frame(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+def from_frame(x: np.ndarray, y: np.ndarray, orthonormal: bool = False) -> np.ndarray:
     """The rotation taking the basis (X, Y, Z) to the right-handed frame
     (x, y', x cross y') with y' the part of y perpendicular to x (..., 3,
-    any lengths). Each component is 0.5 sqrt(1 +- the matrix diagonal) with
-    the sign of the matching off-diagonal difference: no branches; the
-    error is about 1e-8 rad only within 1e-8 of a half turn. w >= 0."""
-    x = x / norm(x)[..., None]
-    y = y - dot(y, x)[..., None] * x
-    y = y / norm(y)[..., None]
+    any lengths; orthonormal: the caller guarantees unit x and y with
+    y perpendicular to x, and they are used as they are). Each component is
+    0.5 sqrt(1 +- the matrix diagonal) with the sign of the matching
+    off-diagonal difference: no branches; the error is about 1e-8 rad only
+    within 1e-8 of a half turn. w >= 0."""
+    if not orthonormal:
+        x = x / norm(x)[..., None]
+        y = y - dot(y, x)[..., None] * x
+        y = y / norm(y)[..., None]
     z = cross(x, y)
     m00, m10, m20 = x[..., 0], x[..., 1], x[..., 2]
     m01, m11, m21 = y[..., 0], y[..., 1], y[..., 2]

@@ -822,8 +822,10 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach, box=1):
     unreach = np.mean(ratio > 1.0, axis=-1)
     for i, l in enumerate(limbs):
         reach[l["name"]] = float(unreach[i])
-    D1 = ik.frame_rotation(dir1_T[:, None], hinge_T[:, None], mid - base, normal)
-    D2 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], end - mid, normal)
+    # the bones' directions are unit by the triangle's construction, the normal unit and
+    # perpendicular to both
+    D1 = ik.frame_rotation(dir1_T[:, None], hinge_T[:, None], (mid - base) / L1[..., None], normal, True)
+    D2 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], (end - mid) / L2[..., None], normal, True)
     tw = [i for i, l in enumerate(limbs) if l["twist_share"]]
     if tw:
         # the lower bone takes a share of the end's twist about it (forearm pronation)
@@ -963,7 +965,7 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
     # the limb bent towards a (phi = 0): the lower bone runs (de - L1 cos_a) u - L1 sin_a a
     de, cos_a, sin_a, _ = ik.reach_geometry(d, L1, L2, soft, np.radians(25))
     lower = (de - L1 * cos_a)[..., None] * u - (L1 * sin_a)[..., None] * a
-    D2_0 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], lower, Q.cross(a, u))
+    D2_0 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], lower / L2[..., None], Q.cross(a, u), True)
     W0 = Q.inv_mul(D2_0, D_end)
     up = Q.rotate(Q.conj(D2_0), u)
     P = Q.mul(np.concatenate([np.zeros(up.shape[:-1] + (1,)), up], axis=-1), W0)
