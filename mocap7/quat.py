@@ -238,7 +238,7 @@ def from_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
 
 def from_rotvec(rv: np.ndarray) -> np.ndarray:
     rv = np.asarray(rv, dtype=float)
-    ang = np.linalg.norm(rv, axis=-1)
+    ang = norm(rv)
     half = 0.5 * ang
     s = np.where(ang > 1e-12, np.sin(half) / np.where(ang > 1e-12, ang, 1.0), 0.5 - ang * ang / 48.0)
     return np.concatenate([np.cos(half)[..., None], rv * s[..., None]], axis=-1)
@@ -247,7 +247,7 @@ def from_rotvec(rv: np.ndarray) -> np.ndarray:
 def to_rotvec(q: np.ndarray) -> np.ndarray:
     q = q * np.where(q[..., :1] < 0, -1.0, 1.0)
     v = q[..., 1:]
-    s = np.linalg.norm(v, axis=-1)
+    s = norm(v)
     ang = 2.0 * np.arctan2(s, q[..., 0])
     k = np.where(s > 1e-12, ang / np.where(s > 1e-12, s, 1.0), 2.0)
     return v * k[..., None]
@@ -255,7 +255,7 @@ def to_rotvec(q: np.ndarray) -> np.ndarray:
 
 def angle(q: np.ndarray) -> np.ndarray:
     """Rotation angle (radians, 0..pi) of each quaternion."""
-    return 2.0 * np.arctan2(np.linalg.norm(q[..., 1:], axis=-1), np.abs(q[..., 0]))
+    return 2.0 * np.arctan2(norm(q[..., 1:]), np.abs(q[..., 0]))
 
 
 def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
