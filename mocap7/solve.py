@@ -790,7 +790,7 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach, box=1):
     (F, 3) the paper's normal vector, swivel ("wrist": the most probable
     wrist, else the normal vector), name (for reach). box: the swivel cost's
     moving-mean width in frames."""
-    G, P = kin.G, kin.P
+    P = kin.P
     A = [l["a"] for l in limbs]
     B = [l["b"] for l in limbs]
     C = [l["c"] for l in limbs]
