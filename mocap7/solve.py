@@ -60,7 +60,7 @@ class SolveOptions:
     to_s: float | None = None
     fps: float | None = None
     forearm_twist: float = 0.6         # share of the hand's twist the forearm takes
-    soft_reach_m: float = 0.004
+    soft_reach_m: float = 0.008
     max_fill_s: float = 0.5
     workers: int = 0                   # IK processes; 0: as many as the take is worth (parallel.default_workers)
 

@@ -61,7 +61,7 @@ def test_fk_puts_hands_and_feet_on_their_targets(clip, clean_take):
         _, PT = ch.tpose_fk()
         full = (np.linalg.norm(PT[mid] - PT[base]) + np.linalg.norm(PT[j] - PT[mid])) * clip.skeleton.units_m
         # a target within reach (short of the soft zone near full stretch) is met exactly
-        inside = np.linalg.norm(target - P[:, base], axis=-1) < full - 2 * SolveOptions().soft_reach_m
+        inside = np.linalg.norm(target - P[:, base], axis=-1) < full - SolveOptions().soft_reach_m - 0.001
         assert inside.sum() > 10, site
         err = np.linalg.norm(P[:, j] - target, axis=-1)
         assert err[inside].max() < 0.001, site
