@@ -284,6 +284,7 @@ def world_frame(cal_pos: np.ndarray, sites, up: np.ndarray) -> np.ndarray:
 
 CHAINS = ("leg", "arm", "spine")
 RATIO_PRIOR_SIGMA = 0.15      # actor/character ratios are near 1 unless the data says otherwise
+FIT_TRUST_SIGMA = 3.0         # an actor fit worse than this (rms of the strap sites' residuals) measures no proportions
 RATIO_SNAP = 0.12             # within 12 %: the character's own proportions (the sensors cannot tell finer:
                               # field distortion far from the transmitter bends a T-pose by several cm)
 

@@ -139,6 +139,10 @@ def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None =
         cal = calibrate(cs, character, window, chest_ok)
     report["calibration"] = dict(cal.as_dict(), window_source=how,
                                  window_s=[round(window[0] / cs.rate_hz, 3), round(window[1] / cs.rate_hz, 3)])
+    if cal.actor.get("fit_rms_sigma", 0.0) > C.FIT_TRUST_SIGMA:
+        warnings.append(f"the calibration pose fits poorly (strap-site residual {cal.actor['fit_rms_sigma']:.1f} "
+                        "sigma): the actor's proportions were not measured; hold the T-pose still, arms out, "
+                        "within 2 m of the transmitter")
     # ---------------------------------------------------------------- IK
     with _timed(report, "targets"):
         wpos, wquat = cal.to_world(cs.pos, cs.quat)
@@ -252,6 +256,12 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True) -> C.
     c, r_fit, _, rms, A = C.place_actor(cal_pos[use], [bones[k] for k in use], [sites[k] for k in use], axes,
                                         gpos_T, character.skeleton.parents, chain, scale, c, r0=r0)
     r_used = np.where(np.abs(r_fit - 1.0) < C.RATIO_SNAP, 1.0, r_fit)
+    if rms > C.FIT_TRUST_SIGMA:
+        # the sensors do not sit where any actor in a T-pose would put them (a hold far from
+        # the transmitter, a noisy or moving one): its proportions are not a measurement
+        r_used = np.ones_like(r_fit)
+        notes.append(f"the calibration pose fits the actor poorly (strap-site residual rms {rms:.2f} sigma, "
+                     f"more than {C.FIT_TRUST_SIGMA:g}): the character's own proportions are used")
     if np.any(r_used != r_fit):
         # re-place with the snapped ratios held fixed
         c, _, _, rms, _ = C.place_actor(cal_pos[use], [bones[k] for k in use], [sites[k] for k in use], axes,
@@ -281,6 +291,7 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True) -> C.
     dy = -floor * r_used[0]
     t_wt = -c + shift + np.array([0.0, dy, 0.0])
     actor = {"height_m": float(character.height_m * r_used[0]) if hasattr(character, "height_m") else 0.0,
+             "fit_rms_sigma": round(float(rms), 3),
              "leg_ratio_measured": float(r_fit[0]), "arm_ratio_measured": float(r_fit[1]),
              "spine_ratio_measured": float(r_fit[2]),
              "hand_sensor_span_m": float(np.linalg.norm(cal_pos[sites.index("left_hand")] - cal_pos[sites.index("right_hand")]))}

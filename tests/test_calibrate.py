@@ -165,3 +165,37 @@ def test_place_actor_recovers_a_smaller_actor():
                                     c_true + 0.05, r0=0.9)
     assert np.allclose(r, r_true, atol=0.03)
     assert np.linalg.norm(c - c_true) < 0.02
+
+
+def test_a_calibration_pose_no_actor_fits_measures_no_proportions():
+    """Sensors that sit where no T-posed actor would put them (a hold far from
+    the transmitter in a distorted, noisy field) give an actor fit many sigma
+    off: the character's own proportions are used and the solve warns,
+    instead of retargeting the whole take by a ratio that is noise (a leg
+    ratio of 0.84 made a harsh take 30 cm off)."""
+    import dataclasses
+
+    from conftest import FIXTURES
+    from mocap7 import clean as CL
+    from mocap7 import m7log
+    from mocap7.solve import SolveOptions, _calibration_window, calibrate, solve_streams
+
+    s = m7log.read_streams(str(FIXTURES / "walk_normal.m7"))
+    cs, _, _ = CL.clean(s, smooth_hz=6.0)
+    (a, b), _ = _calibration_window(cs, SolveOptions())
+    good = calibrate(cs, default_character(), (a, b))
+    assert good.actor["fit_rms_sigma"] < C.FIT_TRUST_SIGMA
+    # every sensor displaced by its own 12 cm during the hold (and only there)
+    rng = np.random.default_rng(5)
+    off = rng.normal(size=(len(cs.sites), 3))
+    off *= 0.12 / np.linalg.norm(off, axis=-1, keepdims=True)
+    pos = cs.pos.copy()
+    pos[a:b] += off
+    bad = calibrate(dataclasses.replace(cs, pos=pos), default_character(), (a, b))
+    assert bad.actor["fit_rms_sigma"] > C.FIT_TRUST_SIGMA
+    assert bad.ratios == {"leg": 1.0, "arm": 1.0, "spine": 1.0}
+    assert any("fits the actor poorly" in n for n in bad.notes)
+    raw = dataclasses.replace(s, pos=s.pos.copy())
+    raw.pos[a:b] += off
+    r = solve_streams(raw, default_character(), SolveOptions(calibration=f"{a / s.rate_hz:g}-{b / s.rate_hz:g}"))
+    assert any("calibration pose fits poorly" in w for w in r.report["warnings"])
