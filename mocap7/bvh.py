@@ -591,11 +591,7 @@ class _TableFormatter:
     def format(self, values: np.ndarray):
         v = np.asarray(values, dtype=np.float64)
         F, C = v.shape
-        if F == 0:
-            return b""
-        if C == 0:
-            return b"\n" * F
-        if not self.fast:
+        if F == 0 or C == 0 or not self.fast:
             return _format_table_plain(v, self.decimals)
         hi, lo = float(v.max()), float(v.min())
         if not (math.isfinite(hi) and math.isfinite(lo)):

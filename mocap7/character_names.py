@@ -308,6 +308,11 @@ def find_roles(skel: Skeleton, maps: dict[str, str] | None = None, required: boo
             roles[role] = j
             used.add(j)
 
+    def only_free_child(j):
+        """j's one child not given a role yet, or None when it has none or several."""
+        kids = [c for c in skel.children(j) if c not in used]
+        return kids[0] if len(kids) == 1 else None
+
     # ends first: hips, head, then limbs down the chains
     setr("hips", pick("hips"))
     setr("head", pick("head", roles.get("hips")))
@@ -322,9 +327,7 @@ def find_roles(skel: Skeleton, maps: dict[str, str] | None = None, required: boo
             if p >= 0 and p not in used:
                 setr(f"{side}_upper_arm", p)
         if f"{side}_forearm" not in roles and ua is not None:
-            kids = [c for c in skel.children(ua) if c not in used]
-            if len(kids) == 1:
-                setr(f"{side}_forearm", kids[0])
+            setr(f"{side}_forearm", only_free_child(ua))
         fa = roles.get(f"{side}_forearm")
         h = pick(f"{side}_hand", fa, nearest=True)
         if fa is not None and (h is None or not _is_ancestor(skel, fa, h)):
@@ -336,9 +339,7 @@ def find_roles(skel: Skeleton, maps: dict[str, str] | None = None, required: boo
         ul = roles.get(f"{side}_upper_leg")
         setr(f"{side}_lower_leg", pick(f"{side}_lower_leg", ul, nearest=True))
         if f"{side}_lower_leg" not in roles and ul is not None:
-            kids = [c for c in skel.children(ul) if c not in used]
-            if len(kids) == 1:
-                setr(f"{side}_lower_leg", kids[0])
+            setr(f"{side}_lower_leg", only_free_child(ul))
         ll = roles.get(f"{side}_lower_leg")
         f = pick(f"{side}_foot", ll, nearest=True)
         if f is None and ll is not None:

@@ -508,9 +508,10 @@ def _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T, irep) -> 
 
 
 def _ik_block(character, cal, tg, opts, chest_ok, loc, trans, tpose_m=None, keep=slice(None), box=1):
-    """The IK of one block of frames (see solve_ik): writes the joints it
-    solves for the frames `keep` (of the block's) into loc (frames, J, 4) and
-    trans (frames, J, 3, character units), which hold the T-pose elsewhere.
+    """The IK of one block of frames (see solve_ik): writes every joint's
+    local rotation and translation (character units) for the frames `keep`
+    (of the block's) into loc (frames, J, 4) and trans (frames, J, 3); the
+    joints the IK does not set keep the T-pose.
     box: the swivel cost's moving-mean width (frames). Returns report values."""
     sk = character.skeleton
     um = sk.units_m
@@ -998,16 +999,21 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
         turn = np.arctan2(-Q.dot(ap, b[..., 1:, :]), Q.dot(ap, a[..., 1:, :]))
         shift[..., 1:] = np.cumsum(turn, axis=-1)
         cs_, sn_ = np.cos(shift), np.sin(shift)
-        for i in (1, 4):     # B cos(phi) + C sin(phi) with phi = psi - shift, as functions of psi
-            B, Cc = coef[i].copy(), coef[i + 1].copy()
-            coef[i], coef[i + 1] = B * cs_ - Cc * sn_, B * sn_ + Cc * cs_
-        ct = np.moveaxis(coef, -1, 0)
+
+        def turned(cf, sign):
+            """B cos(phi) + C sin(phi) as a function of phi + sign * shift (both pairs)."""
+            cf = cf.copy()
+            for i in (1, 4):
+                B, Cc = cf[i].copy(), cf[i + 1].copy()
+                cf[i], cf[i + 1] = B * cs_ - sign * Cc * sn_, sign * B * sn_ + Cc * cs_
+            return cf
+
+        # averaged as functions of psi = phi + shift, then back in each frame's own phi
+        # (only differences of shift matter)
+        ct = np.moveaxis(turned(coef, 1.0), -1, 0)
         for _ in range(3):
             ct = C.moving_mean(ct, box)
-        coef = np.moveaxis(ct, 0, -1).copy()
-        for i in (1, 4):     # back in each frame's own phi: only differences of shift matter
-            B, Cc = coef[i].copy(), coef[i + 1].copy()
-            coef[i], coef[i + 1] = B * cs_ + Cc * sn_, Cc * cs_ - B * sn_
+        coef = turned(np.moveaxis(ct, 0, -1), -1.0)
     psis = np.linspace(0, 2 * np.pi, K, endpoint=False)    # candidates in the frame's own phi
     ex = (slice(None),) + (None,) * shift.ndim
     cph, sph = np.cos(psis)[ex], np.sin(psis)[ex]
