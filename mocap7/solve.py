@@ -41,6 +41,7 @@ from . import clean as CL
 from . import ik
 from . import parallel
 from . import quat as Q
+from . import swivel_prior as SP
 from .errors import CalibrationError, CharacterError, DataError, UsageError
 from .skeleton import Motion
 from .streams import SensorStreams
@@ -55,6 +56,7 @@ class SolveOptions:
     foot_lock: bool = True
     floor: bool = True                 # feet never through the floor
     elbow_swivel: str = "wrist"        # wrist: the most probable wrist; normal: the paper's normal vector
+    elbow_prior: float = 2.0           # weight of the learned elbow direction (swivel_prior.py); 0: off
     knee_foot_share: float = 0.6       # the knee's hinge axis: this share from the foot, the rest from the pelvis
     from_s: float | None = None
     to_s: float | None = None
@@ -576,12 +578,12 @@ def _ik_block(character, cal, tg, opts, chest_ok, loc, trans, tpose_m=None, keep
                 fk_from(j)          # the clavicle moved: refresh down to the shoulder
         limbs.append(dict(a=ua, b=fa, c=hd, target=p_wrist, g_end=g_hand, kind="arm", D_body=D_c,
                           twist_share=opts.forearm_twist, normal_end=tg.get(f"n_{side}_arm"),
-                          swivel=opts.elbow_swivel, name=f"{side}_arm"))
+                          swivel=opts.elbow_swivel, name=f"{side}_arm", prior_weight=opts.elbow_prior))
     for side in ("left", "right"):
         limbs.append(dict(a=roles[f"{side}_upper_leg"], b=roles[f"{side}_lower_leg"], c=roles[f"{side}_foot"],
                           target=tg[f"p_{side}_ankle"], g_end=tg[f"g_{side}_foot"], kind="leg", D_body=D_h,
                           twist_share=0.0, normal_end=tg[f"n_{side}_leg"], swivel="normal",
-                          name=f"{side}_leg"))
+                          name=f"{side}_leg", prior_weight=0.0))
     reach: dict = {}
     _solve_limbs(sk, limbs, grot_T, gpos_T, kin, opts.soft_reach_m, reach, box)
     for k, v in reach.items():
@@ -800,7 +802,8 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach, box=1):
     ("arm" / "leg"), D_body (F, 4) the trunk rotation its pole follows,
     twist_share (of the end's twist given to the lower bone), normal_end
     (F, 3) the paper's normal vector, swivel ("wrist": the most probable
-    wrist, else the normal vector), name (for reach). box: the swivel cost's
+    wrist, else the normal vector), name (for reach), prior_weight (arms: the
+    weight of the learned elbow direction, 0: none). box: the swivel cost's
     moving-mean width in frames."""
     P = kin.P
     A = [l["a"] for l in limbs]
@@ -823,8 +826,18 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach, box=1):
     if nv:
         bend_n[nv] = Q.cross(u[nv], np.stack([limbs[i]["normal_end"] for i in nv]))
     if sw:
+        prior = None
+        wp = np.array([limbs[i]["prior_weight"] for i in sw], dtype=float)
+        if wp.any():
+            # where people hold their elbows with the hand so (swivel_prior.py), weighed;
+            # the arms' bodies are the chest (one D for all)
+            side = np.array([1.0 if limbs[i]["name"].startswith("left") else -1.0 for i in sw])
+            D_c = limbs[sw[0]]["D_body"]
+            phi = SP.arm_features(D_c, base[sw], target[sw], D_end[sw], (L1[sw] + L2[sw])[:, 0],
+                                  dir2_T[sw], hinge_T[sw], side)
+            prior = SP.predict(SP.load(), phi, D_c, side) * wp[:, None, None]
         bend_n[sw] = _swivel_by_wrist(base[sw], target[sw], L1[sw], L2[sw], D_end[sw], dir1_T[sw], dir2_T[sw],
-                                      hinge_T[sw], soft, box=box)
+                                      hinge_T[sw], soft, box=box, prior=prior)
     w = np.clip(Q.norm(bend_n) / 0.4, 0.0, 1.0)[..., None]
     pole = Q.rotate(np.stack([l["D_body"] for l in limbs]),
                     np.array([POLE[k] for k in kinds])[:, None])
@@ -943,7 +956,8 @@ def _swivel_box(rate_hz: float) -> int:
     return max(1, w | 1)
 
 
-def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft, K=SWIVEL_SAMPLES, box=1):
+def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft, K=SWIVEL_SAMPLES, box=1,
+                     prior=None):
     """The elbow's swivel that makes the wrist's rotation the most probable.
 
     For candidate swivels phi about the shoulder-to-wrist axis u, the hand's
@@ -964,6 +978,9 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
     carried along (the reference's own turn from frame to frame, accumulated:
     parallel transport for small steps), so it compares the same physical
     swivels even where the reference spins (an arm pointing along it).
+    prior (n, F, 3): a direction the elbow is likely in, its length the
+    prior's weight: a von Mises term -2 prior . bend(phi) joins each
+    candidate's cost (its own form B cos(phi) + C sin(phi); not averaged).
     Arrays are stacked limbs: base, target (n, F, 3), D_end (n, F, 4), L1, L2
     (n, 1), dir1_T, dir2_T, hinge_T (n, 3). Returns bend directions (n, F, 3)
     for two_bone."""
@@ -1022,6 +1039,10 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
     sv = np.sqrt(np.clip(coef[3] + coef[4] * cph + coef[5] * sph, 0.0, 1.0))
     k_ = np.where(sv > 1e-9, 2.0 * np.arcsin(sv) / np.maximum(sv, 1e-9), 2.0)
     costs = k_ * k_ * quad
+    if prior is not None:
+        # a von Mises prior on the bend direction: -2 log p = -2 prior . direction (+ const)
+        pa_, pb_ = Q.dot(prior, a), Q.dot(prior, b)
+        costs = costs - 2.0 * (cph * pa_ + sph * pb_)
     k = np.argmin(costs, axis=0)[None]
     c0 = np.take_along_axis(costs, k, 0)[0]
     cm = np.take_along_axis(costs, (k - 1) % K, 0)[0]
