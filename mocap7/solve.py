@@ -1053,11 +1053,31 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
     return np.cos(ph)[..., None] * a + np.sin(ph)[..., None] * b
 
 
+FOOT_DRIFT_S = 1.0   # a contact longer than this follows the ankle's moving mean over it (a standing foot shifts)
+
+
+def _contact_anchor(seg: np.ndarray, k: int) -> np.ndarray:
+    """Where a planted ankle is, frame by frame, over one contact seg (L, 3):
+    the contact's mean, or for a contact longer than k frames the centred
+    mean over k frames (cut at the contact's ends: nothing of the swing
+    before or after leaks in)."""
+    L = len(seg)
+    if L <= k:
+        return np.broadcast_to(seg.mean(axis=0), seg.shape)
+    c = np.concatenate([np.zeros((1, 3)), np.cumsum(seg, axis=0)])
+    i = np.arange(L)
+    lo, hi = np.maximum(i - k // 2, 0), np.minimum(i + k // 2 + 1, L)
+    return (c[hi] - c[lo]) / (hi - lo)[:, None]
+
+
 def _foot_lock(p_ankle, rate_hz):
     """Pin the ankle while the foot is planted; smooth release.
 
     Planted: ankle speed below 0.15 m/s and height within 4 cm of the foot's
-    low level. During a contact the target is the contact's mean position;
+    low level. During a contact the target is the contact's mean position,
+    or in a contact longer than FOOT_DRIFT_S its mean over that time (a foot
+    that stands for seconds shifts and rolls a little with the weight on it:
+    a pin to the whole contact's mean bends a straight knee by its error);
     the transition blends over 0.1 s."""
     F = p_ankle.shape[0]
     v = np.linalg.norm(np.gradient(p_ankle, axis=0), axis=-1) * rate_hz
@@ -1073,11 +1093,14 @@ def _foot_lock(p_ankle, rate_hz):
     wgt = np.zeros(F)
     anchor = np.zeros((F, 3))
     n = max(int(round(0.1 * rate_hz)), 1)
+    k = max(int(round(FOOT_DRIFT_S * rate_hz)), 1) | 1
     for s0, s1 in zip(starts, ends):
         if s1 - s0 < 3:
             continue
-        m = np.mean(p_ankle[s0:s1], axis=0)
+        m = _contact_anchor(p_ankle[s0:s1], k)
         lo, hi = max(0, s0 - n), min(F, s1 + n)
+        # the anchor held at its ends through the blends
+        m = np.concatenate([np.repeat(m[:1], s0 - lo, axis=0), m, np.repeat(m[-1:], hi - s1, axis=0)])
         ramp = np.ones(hi - lo)
         r_in = np.arange(1, s0 - lo + 1) / (s0 - lo + 1) if s0 > lo else np.empty(0)
         r_out = np.arange(hi - s1, 0, -1) / (hi - s1 + 1) if hi > s1 else np.empty(0)
@@ -1086,7 +1109,7 @@ def _foot_lock(p_ankle, rate_hz):
             ramp[s1 - lo:] = r_out
         ramp = 0.5 - 0.5 * np.cos(np.pi * ramp)
         upd = ramp > wgt[lo:hi]
-        anchor[lo:hi][upd] = m
+        anchor[lo:hi][upd] = m[upd]
         wgt[lo:hi] = np.maximum(wgt[lo:hi], ramp)
     # pin only the horizontal motion fully; keep vertical from the sensor but never below the contact level
     tgt = out * (1 - wgt[:, None]) + anchor * wgt[:, None]

@@ -282,3 +282,46 @@ def test_raw_capture_with_its_rate(tmp_path):
     r = run("solve", str(fob), "--rate", "30", "-o", str(out))
     assert r.returncode == 0, r.stderr.decode()
     assert bvh.load(str(out)).frames == 229
+
+
+def _stance(rate=100.0, seconds=4.0, drift_m=0.03, noise_m=0.0005, seed=0):
+    """An ankle standing on the floor for `seconds` (drifting `drift_m` along x as
+    the weight shifts), between two steps, with per-frame noise (what is left
+    after the clean stage's smoothing)."""
+    rng = np.random.default_rng(seed)
+    n = int(seconds * rate)
+    swing = int(0.4 * rate)
+    x = np.concatenate([np.linspace(-0.5, 0.0, swing, endpoint=False), np.linspace(0.0, drift_m, n),
+                        drift_m + np.linspace(0.0, 0.5, swing + 1)[1:]])
+    y = np.concatenate([0.08 + 0.04 * np.sin(np.linspace(0, np.pi, swing)), np.full(n, 0.08),
+                        0.08 + 0.04 * np.sin(np.linspace(0, np.pi, swing))])
+    true = np.stack([x, y, np.zeros_like(x)], -1)
+    return true, true + rng.normal(0, noise_m, true.shape), slice(swing + 10, swing + n - 10)
+
+
+def test_a_standing_foot_is_held_still_but_follows_its_weight_shift():
+    """Seconds of standing: the noise's speed goes (what a pin is for), but the
+    target follows the slow shift of the foot (3 cm over 4 s) instead of
+    sitting on the whole stance's mean (1.5 cm off at its ends, which a straight
+    knee turns into a bend)."""
+    from mocap7.solve import _foot_lock
+    rate = 100.0
+    true, noisy, st = _stance(rate)
+    tgt, planted = _foot_lock(noisy, rate)
+    assert planted[st].mean() > 0.95
+    err = np.linalg.norm(tgt[st] - true[st], axis=-1)
+    assert err.max() < 0.006
+    speed = np.linalg.norm(np.diff(tgt[st], axis=0), axis=-1) * rate
+    raw = np.linalg.norm(np.diff(noisy[st], axis=0), axis=-1) * rate
+    assert speed.mean() < 0.05 * raw.mean() + 0.01
+
+
+def test_a_short_contact_is_pinned_to_its_mean():
+    """A step's contact (0.5 s, shorter than the drift window) is one place."""
+    from mocap7.solve import _foot_lock
+    rate = 100.0
+    true, noisy, st = _stance(rate, seconds=0.5, drift_m=0.0)
+    tgt, _ = _foot_lock(noisy, rate)
+    inner = tgt[st]
+    assert np.ptp(inner, axis=0).max() < 1e-12
+    assert np.linalg.norm(inner[0] - true[st][0]) < 0.002
