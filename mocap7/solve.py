@@ -57,6 +57,7 @@ class SolveOptions:
     floor: bool = True                 # feet never through the floor
     elbow_swivel: str = "wrist"        # wrist: the most probable wrist; normal: the paper's normal vector
     elbow_prior: float = 2.0           # weight of the learned elbow direction (swivel_prior.py); 0: off
+    knee_prior: float = 0.7            # weight of the learned knee direction (swivel_prior.py); 0: off
     knee_foot_share: float = 0.6       # the knee's hinge axis: this share from the foot, the rest from the pelvis
     from_s: float | None = None
     to_s: float | None = None
@@ -583,7 +584,7 @@ def _ik_block(character, cal, tg, opts, chest_ok, loc, trans, tpose_m=None, keep
         limbs.append(dict(a=roles[f"{side}_upper_leg"], b=roles[f"{side}_lower_leg"], c=roles[f"{side}_foot"],
                           target=tg[f"p_{side}_ankle"], g_end=tg[f"g_{side}_foot"], kind="leg", D_body=D_h,
                           twist_share=0.0, normal_end=tg[f"n_{side}_leg"], swivel="normal",
-                          name=f"{side}_leg", prior_weight=0.0))
+                          name=f"{side}_leg", prior_weight=opts.knee_prior))
     reach: dict = {}
     _solve_limbs(sk, limbs, grot_T, gpos_T, kin, opts.soft_reach_m, reach, box)
     for k, v in reach.items():
@@ -802,8 +803,8 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach, box=1):
     ("arm" / "leg"), D_body (F, 4) the trunk rotation its pole follows,
     twist_share (of the end's twist given to the lower bone), normal_end
     (F, 3) the paper's normal vector, swivel ("wrist": the most probable
-    wrist, else the normal vector), name (for reach), prior_weight (arms: the
-    weight of the learned elbow direction, 0: none). box: the swivel cost's
+    wrist, else the normal vector), name (for reach), prior_weight (the
+    weight of the learned elbow or knee direction, 0: none). box: the swivel cost's
     moving-mean width in frames."""
     P = kin.P
     A = [l["a"] for l in limbs]
@@ -833,9 +834,9 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach, box=1):
             # the arms' bodies are the chest (one D for all)
             side = np.array([1.0 if limbs[i]["name"].startswith("left") else -1.0 for i in sw])
             D_c = limbs[sw[0]]["D_body"]
-            phi = SP.arm_features(D_c, base[sw], target[sw], D_end[sw], (L1[sw] + L2[sw])[:, 0],
-                                  dir2_T[sw], hinge_T[sw], side)
-            prior = SP.predict(SP.load(), phi, D_c, side) * wp[:, None, None]
+            phi = SP.limb_features(D_c, base[sw], target[sw], D_end[sw], (L1[sw] + L2[sw])[:, 0],
+                                   dir2_T[sw], hinge_T[sw], side)
+            prior = SP.predict(SP.load("arm"), phi, D_c, side) * wp[:, None, None]
         bend_n[sw] = _swivel_by_wrist(base[sw], target[sw], L1[sw], L2[sw], D_end[sw], dir1_T[sw], dir2_T[sw],
                                       hinge_T[sw], soft, box=box, prior=prior)
     w = np.clip(Q.norm(bend_n) / 0.4, 0.0, 1.0)[..., None]
@@ -843,6 +844,17 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach, box=1):
                     np.array([POLE[k] for k in kinds])[:, None])
     pole = pole - Q.dot(pole, u)[..., None] * u
     bend = w * _unit(bend_n) + (1 - w) * _unit(pole)
+    legs = [i for i, l in enumerate(limbs) if l["kind"] == "leg" and l["prior_weight"]]
+    if legs:
+        # where people hold their knees with the foot so (swivel_prior.py), added with its
+        # weight to the unit bend direction (perpendicular to the hip-ankle axis)
+        side = np.array([1.0 if limbs[i]["name"].startswith("left") else -1.0 for i in legs])
+        wl = np.array([limbs[i]["prior_weight"] for i in legs], dtype=float)
+        D_h = limbs[legs[0]]["D_body"]
+        phi = SP.limb_features(D_h, base[legs], target[legs], D_end[legs], (L1[legs] + L2[legs])[:, 0],
+                               dir2_T[legs], hinge_T[legs], side)
+        b_l = bend[legs] - Q.dot(bend[legs], u[legs])[..., None] * u[legs]
+        bend[legs] = _unit(b_l) + SP.predict(SP.load("leg"), phi, D_h, side) * wl[:, None, None]
     mid, end, psi, ratio, normal = ik.two_bone(base, target, L1, L2, bend, soft=soft, min_angle=np.radians(25))
     unreach = np.mean(ratio > 1.0, axis=-1)
     for i, l in enumerate(limbs):

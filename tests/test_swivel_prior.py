@@ -22,8 +22,9 @@ def _mirror_q(q):
 
 
 def test_the_shipped_model_loads_and_left_out_what_the_bench_and_fixtures_evaluate():
-    W = SP.load()
-    assert W.shape == (SP.N_FEATURES, 3) and np.isfinite(W).all()
+    for kind in SP.KINDS:
+        W = SP.load(kind)
+        assert W.shape == (SP.N_FEATURES, 3) and np.isfinite(W).all()
     with open(SP._PATH, encoding="utf-8") as fh:
         meta = json.load(fh)["fitted_on"]
     # the fixtures' regression takes are walk_normal and punch_normal: never fitted on
@@ -48,10 +49,20 @@ def test_a_hanging_arm_has_its_elbow_behind():
     """Arms down at the sides, hands neutral: people's elbows point back."""
     I = np.array([[1.0, 0.0, 0.0, 0.0]])
     down = Q.from_axis_angle(np.array([0.0, 0.0, 1.0]), np.radians(-90.0))[None]   # +X to -Y
-    phi = SP.arm_features(I, np.zeros((1, 3)), np.array([[0.0, -0.55, 0.05]]), down, 0.6,
+    phi = SP.limb_features(I, np.zeros((1, 3)), np.array([[0.0, -0.55, 0.05]]), down, 0.6,
                           LEFT_DIR2, LEFT_HINGE, 1.0)
-    d = SP.predict(SP.load(), phi, I, 1.0)[0]
+    d = SP.predict(SP.load("arm"), phi, I, 1.0)[0]
     assert d[2] < -0.6 and np.linalg.norm(d) <= 1.0 + 1e-12
+
+
+def test_a_bent_standing_leg_has_its_knee_forward():
+    """The ankle below the hip and a little forward, the foot flat ahead: the knee points forward."""
+    I = np.array([[1.0, 0.0, 0.0, 0.0]])
+    shank, hinge = np.array([0.0, -1.0, 0.0]), np.array([1.0, 0.0, 0.0])   # cross(shank, -Z)
+    for drop in (0.8, 0.6):
+        phi = SP.limb_features(I, np.zeros((1, 3)), np.array([[0.0, -drop, 0.05]]), I, 0.9, shank, hinge, 1.0)
+        d = SP.predict(SP.load("leg"), phi, I, 1.0)[0]
+        assert d[2] > 0.9
 
 
 def test_a_right_arm_is_the_mirror_of_a_left_one():
@@ -61,11 +72,11 @@ def test_a_right_arm_is_the_mirror_of_a_left_one():
     D_h = Q.normalize(rng.normal(size=(F, 4)))
     sh = rng.normal(size=(F, 3)) * 0.1
     wr = sh + rng.normal(size=(F, 3)) * 0.3
-    W = SP.load()
-    left = SP.predict(W, SP.arm_features(D_c, sh, wr, D_h, 0.6, LEFT_DIR2, LEFT_HINGE, 1.0), D_c, 1.0)
+    W = SP.load("arm")
+    left = SP.predict(W, SP.limb_features(D_c, sh, wr, D_h, 0.6, LEFT_DIR2, LEFT_HINGE, 1.0), D_c, 1.0)
     M = SP.MIRROR
     # the mirrored right arm: positions mirrored, rotations mirrored, its own T-pose axes
-    right = SP.predict(W, SP.arm_features(_mirror_q(D_c), sh * M, wr * M, _mirror_q(D_h), 0.6,
+    right = SP.predict(W, SP.limb_features(_mirror_q(D_c), sh * M, wr * M, _mirror_q(D_h), 0.6,
                                           LEFT_DIR2 * M, np.cross(LEFT_DIR2 * M, [0.0, 0.0, 1.0]), -1.0),
                        _mirror_q(D_c), -1.0)
     assert np.allclose(right, left * M, atol=1e-12)
