@@ -590,6 +590,9 @@ def _ik_block(character, cal, tg, opts, chest_ok, loc, trans, tpose_m=None, keep
     return irep
 
 
+WRITE_CHUNK = 512  # frames per pass of _Kin.write_into (J joints x 4 x 8 bytes a frame: ~45 KB)
+
+
 class _Lazy:
     """`X[:, j]` access to a per-joint function (keeps the helpers' array syntax)."""
 
@@ -714,9 +717,18 @@ class _Kin:
         """The locals and translations of this block, frames `keep`, into loc
         (frames, J, 4) and trans (frames, J, 3, in units of um metres): the
         joints the IK set, and the T-pose for the others."""
+        src = []
         for j in range(self.sk.n):
             q = self.L.get(j)
-            loc[:, j] = self.tl[j] if q is None else (q[keep] if q.ndim > 1 else q)
+            src.append(self.tl[j] if q is None else (q[keep] if q.ndim > 1 else q))
+        # each joint's column is a strided write across the frames: a chunk of frames at a
+        # time keeps the rows being filled in the cache (one pass over memory, not one per joint)
+        n = loc.shape[0]
+        for c0 in range(0, n, WRITE_CHUNK):
+            c1 = min(n, c0 + WRITE_CHUNK)
+            dst = loc[c0:c1]
+            for j, q in enumerate(src):
+                dst[:, j] = q if q.ndim == 1 else q[c0:c1]
         trans[:] = self.sk.offsets                      # the offsets, in the character units
         for j, t in self.T.items():
             trans[:, j] = (t[keep] if t.ndim > 1 else t) / um
