@@ -395,8 +395,8 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
     F = wpos.shape[0]
     block = block or IK_BLOCK
     irep: dict = {}
-    tg = _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep)
     workers = opts.workers if opts.workers and opts.workers > 0 else parallel.default_workers(F)
+    tg = _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep, threads=min(workers, 2))
     alloc = parallel.shared_empty if workers > 1 else np.empty
     loc = alloc((F, sk.n, 4))
     trans = alloc((F, sk.n, 3))
@@ -439,7 +439,7 @@ def _bones(cal, wpos, wquat, sites):
     return {x: (g[i], p[i]) for i, x in enumerate(sites)}
 
 
-def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep) -> dict:
+def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep, threads=1) -> dict:
     """The targets that look along time, for the whole take: the feet (foot
     lock). The rest is made per block (_block_targets).
 
@@ -447,19 +447,36 @@ def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep) 
     by 1/r_leg (the root travels with the leg-length ratio), the trunk's
     targets relative to the hips by 1/r_spine; the hands relative to the
     shoulders by 1/r_arm (in the IK, where the shoulders are known). All
-    ratios 1: the identity."""
+    ratios 1: the identity. threads: the two feet in two threads if > 1."""
     grot_T, gpos_T = _tpose_m(character)
     r_leg = cal.ratios.get("leg", 1.0)
     irep["ratios"] = dict(cal.ratios)
     tg: dict = {"wpos": wpos, "wquat": wquat}
     sites = list(cal.sites)
-    for side in ("left", "right"):
+
+    def ankle(side):
         # the ankle: sensor - (sensor * mount^-1) offset = sensor - sensor (mount^-1 offset)
         k = sites.index(f"{side}_foot")
         c = Q.rotate(Q.conj(np.asarray(cal.mount_rot[k], dtype=float)), np.asarray(cal.mount_off[k], dtype=float))
-        p_ankle = (wpos[:, k] - Q.rotate(wquat[:, k], c)) / r_leg
+        p_ankle = np.empty((wpos.shape[0], 3))
+        for a in range(0, wpos.shape[0], TAKE_CHUNK):      # in chunks that stay in the cache
+            b = a + TAKE_CHUNK
+            p_ankle[a:b] = (wpos[a:b, k] - Q.rotate(wquat[a:b, k], c)) / r_leg
+        contact = None
         if opts.foot_lock:
-            p_ankle, contact = _foot_lock(p_ankle, rate_hz)
+            p_ankle, contact = _foot_lock(p_ankle, rate_hz, inplace=True)
+        return p_ankle, contact
+
+    sides = ("left", "right")
+    if threads > 1:
+        # the feet are independent and numpy lets go of the GIL in its loops: one thread each
+        from concurrent.futures import ThreadPoolExecutor
+        with ThreadPoolExecutor(2) as ex:
+            res = list(ex.map(ankle, sides))
+    else:
+        res = [ankle(side) for side in sides]
+    for side, (p_ankle, contact) in zip(sides, res):
+        if contact is not None:
             irep[f"{side}_foot_contact_fraction"] = round(float(contact.mean()), 4)
         tg[f"p_{side}_ankle"] = p_ankle
         tg[f"pts_{side}_foot"] = tuple(_foot_points(character, side, gpos_T, grot_T))   # (not sliced per block)
@@ -1044,14 +1061,15 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
     return np.cos(ph)[..., None] * a + np.sin(ph)[..., None] * b
 
 
-def _foot_lock(p_ankle, rate_hz):
+def _foot_lock(p_ankle, rate_hz, inplace=False):
     """Pin the ankle while the foot is planted; smooth release.
 
     Planted: ankle speed below 0.15 m/s and height within 4 cm of the foot's
     low level. During a contact the target is the contact's mean position;
-    the transition blends over 0.1 s."""
+    the transition blends over 0.1 s. inplace: the targets are written into
+    p_ankle (and it is returned)."""
     F = p_ankle.shape[0]
-    v = np.linalg.norm(np.gradient(p_ankle, axis=0), axis=-1) * rate_hz
+    v = _speed(p_ankle, rate_hz)
     low = np.percentile(p_ankle[:, 1], 5)
     planted = (v < 0.15) & (p_ankle[:, 1] < low + 0.04)
     # remove one-frame blips
@@ -1060,7 +1078,7 @@ def _foot_lock(p_ankle, rate_hz):
     edges = np.diff(np.concatenate([[0], pl.astype(int), [0]]))
     starts = np.nonzero(edges == 1)[0]
     ends = np.nonzero(edges == -1)[0]
-    out = p_ankle.copy()
+    out = p_ankle if inplace else p_ankle.copy()
     wgt = np.zeros(F)
     anchor = np.zeros((F, 3))
     n = max(int(round(0.1 * rate_hz)), 1)
@@ -1080,8 +1098,34 @@ def _foot_lock(p_ankle, rate_hz):
         anchor[lo:hi][upd] = m
         wgt[lo:hi] = np.maximum(wgt[lo:hi], ramp)
     # pin only the horizontal motion fully; keep vertical from the sensor but never below the contact level
-    tgt = out * (1 - wgt[:, None]) + anchor * wgt[:, None]
-    return tgt, pl
+    # (the blend only where a contact weighs: elsewhere it is the sensor's position itself)
+    on = np.flatnonzero(wgt)
+    w_on = wgt[on, None]
+    out[on] = out[on] * (1 - w_on) + anchor[on] * w_on
+    return out, pl
+
+
+TAKE_CHUNK = 4096   # frames per step of the whole-take loops (the arrays of a step stay in the cache)
+
+
+def _speed(p, rate_hz):
+    """|np.gradient(p, axis=0)| * rate_hz for positions (F, 3) (F >= 2), a
+    chunk of frames at a time (the same operations, in the cache)."""
+    F = p.shape[0]
+    v = np.empty(F)
+    for a in range(0, F, TAKE_CHUNK):
+        b = min(F, a + TAKE_CHUNK)
+        lo, hi = max(a, 1), min(b, F - 1)            # central differences on the inside frames
+        d = np.empty((b - a, 3))
+        d[lo - a:hi - a] = (p[lo + 1:hi + 1] - p[lo - 1:hi - 1]) / 2.0
+        if a == 0:
+            d[0] = p[1] - p[0]
+        if b == F:
+            d[-1] = p[-1] - p[-2]
+        d *= d
+        np.sqrt(d.sum(axis=-1), out=v[a:b])
+    v *= rate_hz
+    return v
 
 
 # ====================================================================== files

@@ -282,3 +282,27 @@ def test_raw_capture_with_its_rate(tmp_path):
     r = run("solve", str(fob), "--rate", "30", "-o", str(out))
     assert r.returncode == 0, r.stderr.decode()
     assert bvh.load(str(out)).frames == 229
+
+
+@pytest.mark.parametrize("frames", [2, 3, 4096, 4097, 9000])
+def test_chunked_speed_is_the_gradient_norm(frames):
+    from mocap7.solve import _speed
+    p = np.random.default_rng(frames).normal(size=(frames, 3))
+    np.testing.assert_array_equal(_speed(p, 100.0), np.linalg.norm(np.gradient(p, axis=0), axis=-1) * 100.0)
+
+
+def test_foot_lock_in_place_is_the_same_lock():
+    from mocap7.solve import _foot_lock
+    t = np.arange(3000) / 100.0
+    # a foot stepping: still for 0.4 s, then 0.6 s in the air, over and over
+    phase = (t % 1.0) < 0.4
+    p = np.stack([np.cumsum(~phase) * 0.01, np.where(phase, 0.08, 0.08 + 0.1 * np.sin(np.pi * ((t % 1.0) - 0.4) / 0.6)),
+                  np.zeros_like(t)], axis=-1)
+    p += np.random.default_rng(1).normal(scale=1e-4, size=p.shape)
+    ref, pl = _foot_lock(p.copy(), 100.0)
+    assert pl.mean() > 0.2
+    q = p.copy()
+    out, pl2 = _foot_lock(q, 100.0, inplace=True)
+    assert out is q
+    np.testing.assert_array_equal(out, ref)
+    np.testing.assert_array_equal(pl2, pl)
