@@ -75,49 +75,81 @@ def mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return a @ _right_matrix(b[..., 0, :])
     if _one_per_row(b, a):
         return b @ _left_matrix(a[..., 0, :])
-    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = aw * bw - ax * bx - ay * by - az * bz
-    out[..., 1] = aw * bx + ax * bw + ay * bz - az * by
-    out[..., 2] = aw * by - ax * bz + ay * bw + az * bx
-    out[..., 3] = aw * bz + ax * by - ay * bx + az * bw
+    return _product(a, b, _MUL_TERMS)
+
+
+# The Hamilton product's four components as signed sums of a_i b_j, in this order:
+# component 0 of a*b is aw bw - ax bx - ay by - az bz, and so on.
+_MUL_TERMS = (((1, 0, 0), (-1, 1, 1), (-1, 2, 2), (-1, 3, 3)),
+              ((1, 0, 1), (1, 1, 0), (1, 2, 3), (-1, 3, 2)),
+              ((1, 0, 2), (-1, 1, 3), (1, 2, 0), (1, 3, 1)),
+              ((1, 0, 3), (1, 1, 2), (-1, 2, 1), (1, 3, 0)))
+# conj(a) * b
+_INV_MUL_TERMS = (((1, 0, 0), (1, 1, 1), (1, 2, 2), (1, 3, 3)),
+                  ((1, 0, 1), (-1, 1, 0), (-1, 2, 3), (1, 3, 2)),
+                  ((1, 0, 2), (1, 1, 3), (-1, 2, 0), (-1, 3, 1)),
+                  ((1, 0, 3), (-1, 1, 2), (1, 2, 1), (-1, 3, 0)))
+
+
+def _product(a, b, terms):
+    """out[..., i] = sum of sign * a[..., j] * b[..., k] over terms[i] (left to
+    right), with two scratch arrays reused: the arithmetic of the written-out
+    expressions, fewer temporaries."""
+    shape = np.broadcast_shapes(a.shape, b.shape)
+    out = np.empty(shape)
+    acc = np.empty(shape[:-1])
+    tmp = np.empty(shape[:-1])
+    for i, row in enumerate(terms):
+        (_, j, k), *rest = row
+        np.multiply(a[..., j], b[..., k], out=acc)
+        for n, (sign, j, k) in enumerate(rest):
+            np.multiply(a[..., j], b[..., k], out=tmp)
+            last = n == len(rest) - 1
+            dst = out[..., i] if last else acc
+            (np.add if sign > 0 else np.subtract)(acc, tmp, out=dst)
     return out
 
 
 def cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Cross product over the last axis (..., 3), faster than np.cross on big arrays."""
-    ux, uy, uz = u[..., 0], u[..., 1], u[..., 2]
-    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
-    out = np.empty(np.broadcast_shapes(u.shape, v.shape))
-    out[..., 0] = uy * vz - uz * vy
-    out[..., 1] = uz * vx - ux * vz
-    out[..., 2] = ux * vy - uy * vx
+    shape = np.broadcast_shapes(u.shape, v.shape)
+    out = np.empty(shape)
+    acc = np.empty(shape[:-1])
+    tmp = np.empty(shape[:-1])
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):       # out_i = u_j v_k - u_k v_j
+        np.multiply(u[..., j], v[..., k], out=acc)
+        np.multiply(u[..., k], v[..., j], out=tmp)
+        np.subtract(acc, tmp, out=out[..., i])
     return out
 
 
 def dot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Dot product over the last axis."""
-    return np.einsum("...i,...i->...", u, v)
+    """Dot product over the last axis (the components' products summed in
+    order, faster than einsum on short vectors)."""
+    u, v = np.asarray(u), np.asarray(v)
+    n = u.shape[-1]
+    if n != v.shape[-1] or n > 4 or u.dtype != v.dtype or u.dtype.kind != "f":
+        return np.einsum("...i,...i->...", u, v)
+    out = u[..., 0] * v[..., 0]
+    if n > 1:
+        tmp = np.empty_like(out)
+        for i in range(1, n):
+            np.multiply(u[..., i], v[..., i], out=tmp)
+            out += tmp
+    return out
 
 
 def norm(v: np.ndarray) -> np.ndarray:
     """Euclidean norm over the last axis (faster than np.linalg.norm)."""
-    return np.sqrt(np.einsum("...i,...i->...", v, v))
+    out = dot(v, v)
+    return np.sqrt(out, out=out) if isinstance(out, np.ndarray) and out.ndim else np.sqrt(out)
 
 
 def inv_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """conj(a) * b (the conjugate folded into the product's signs)."""
     if a.ndim == 1 or b.ndim == 1 or _one_per_row(a, b) or _one_per_row(b, a):
         return mul(conj(a), b)
-    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = aw * bw + ax * bx + ay * by + az * bz
-    out[..., 1] = aw * bx - ax * bw - ay * bz + az * by
-    out[..., 2] = aw * by + ax * bz - ay * bw - az * bx
-    out[..., 3] = aw * bz - ax * by + ay * bx - az * bw
-    return out
+    return _product(a, b, _INV_MUL_TERMS)
 
 
 def mul_inv(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -141,13 +173,15 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
         return v @ to_matrix(q).T
     if _one_per_row(v, q):
         return v @ np.swapaxes(to_matrix(q[..., 0, :]), -1, -2)
-    if v.ndim == 1 and q.ndim > 1 or _one_per_row(q, v):
+    if v.ndim == 1 and q.ndim > 1:
+        return _rotate_const(q, v)
+    if _one_per_row(q, v):
         # one vector c for many rotations: u x c is the matrix product u @ K(c)
-        c = v if v.ndim == 1 else v[..., 0, :]
+        c = v[..., 0, :]
         u = q[..., 1:]
         t = u @ (2.0 * _cross_matrix(c))
         out = cross(u, t)
-        out += c if v.ndim == 1 else v
+        out += v
         out += q[..., :1] * t
         return out
     w = q[..., :1]
@@ -157,6 +191,32 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     out = cross(u, t)
     out += v
     out += w * t
+    return out
+
+
+def _rotate_const(q: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """rotate(q, c) of one vector c (3,) by many rotations q (..., 4):
+    t = 2 u x c (c's components as numbers), out = c + w t + u x t."""
+    cx, cy, cz = (float(e) for e in c)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    sh = q.shape[:-1]
+    out = np.empty(sh + (3,))
+    tmp, acc = np.empty(sh), np.empty(sh)
+    t = np.empty((3,) + sh)
+    for i, (p1, s1, p2, s2) in enumerate(((y, 2.0 * cz, z, 2.0 * cy), (z, 2.0 * cx, x, 2.0 * cz),
+                                          (x, 2.0 * cy, y, 2.0 * cx))):
+        np.multiply(p1, s1, out=t[i])
+        np.multiply(p2, s2, out=tmp)
+        t[i] -= tmp
+    tx, ty, tz = t
+    for i, (p1, s1, p2, s2, ti, ci) in enumerate(((y, tz, z, ty, tx, cx), (z, tx, x, tz, ty, cy),
+                                                  (x, ty, y, tx, tz, cz))):
+        np.multiply(p1, s1, out=acc)
+        np.multiply(p2, s2, out=tmp)
+        acc -= tmp
+        np.multiply(w, ti, out=tmp)
+        acc += tmp
+        np.add(acc, ci, out=out[..., i])
     return out
 
 
