@@ -35,6 +35,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.ndimage import uniform_filter1d
 
 from . import calibrate as C
 from . import clean as CL
@@ -972,6 +973,12 @@ def _swivel_box(rate_hz: float) -> int:
     return max(1, w | 1)
 
 
+def _moving_mean_frames(x, n):
+    """calibrate.moving_mean along the last axis (frames), in one C pass
+    (scipy's uniform filter, the ends repeated)."""
+    return uniform_filter1d(x, n, axis=-1, mode="nearest")
+
+
 def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft, K=SWIVEL_SAMPLES, box=1):
     """The elbow's swivel that makes the wrist's rotation the most probable.
 
@@ -1039,10 +1046,10 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
 
         # averaged as functions of psi = phi + shift, then back in each frame's own phi
         # (only differences of shift matter)
-        ct = np.moveaxis(turned(coef, 1.0), -1, 0)
+        ct = turned(coef, 1.0)
         for _ in range(3):
-            ct = C.moving_mean(ct, box)
-        coef = turned(np.moveaxis(ct, 0, -1), -1.0)
+            ct = _moving_mean_frames(ct, box)
+        coef = turned(ct, -1.0)
     psis = np.linspace(0, 2 * np.pi, K, endpoint=False)    # candidates in the frame's own phi
     ex = (slice(None),) + (None,) * shift.ndim
     cph, sph = np.cos(psis)[ex], np.sin(psis)[ex]
