@@ -17,8 +17,8 @@ from . import quat as Q
 
 
 def _unit(v: np.ndarray, eps: float = 1e-12) -> np.ndarray:
-    n = Q.norm(v)[..., None]
-    return v / np.maximum(n, eps)
+    v = np.asarray(v)
+    return Q.unscale(v, np.maximum(Q.norm(v), eps))
 
 
 def soft_reach(d: np.ndarray, d_max: np.ndarray, soft: float) -> np.ndarray:
@@ -48,11 +48,11 @@ def two_bone(base: np.ndarray, target: np.ndarray, L1, L2,
     L3/(L1+L2) before clamping (..., F), the limb plane's normal (..., F, 3))."""
     axis = target - base
     d = Q.norm(axis)
-    u = axis / np.maximum(d, 1e-12)[..., None]
+    u = Q.unscale(axis, np.maximum(d, 1e-12))
     L1 = np.asarray(L1, dtype=float)
     de, cos_a, sin_a, psi = reach_geometry(d, L1, L2, soft, min_angle)
     # bend direction perpendicular to the axis
-    b = bend_dir - Q.dot(bend_dir, u)[..., None] * u
+    b = bend_dir - Q.scale(u, Q.dot(bend_dir, u))
     bn = Q.norm(b)
     degenerate = bn < 1e-9
     if np.any(degenerate):
@@ -62,9 +62,10 @@ def two_bone(base: np.ndarray, target: np.ndarray, L1, L2,
         fallback = np.where(Q.norm(fallback)[..., None] < 1e-6, fb2, fallback)
         b = np.where(degenerate[..., None], fallback, b)
         bn = Q.norm(b)
-    b = b / np.maximum(bn, 1e-12)[..., None]
-    mid = base + L1[..., None] * (cos_a[..., None] * u + sin_a[..., None] * b)
-    end = base + de[..., None] * u
+    b = Q.unscale(b, np.maximum(bn, 1e-12))
+    mid = Q.scale(Q.scale(u, cos_a) + Q.scale(b, sin_a), L1)
+    mid += base
+    end = base + Q.scale(u, de)
     return mid, end, psi, d / (L1 + L2), Q.cross(b, u)
 
 

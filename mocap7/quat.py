@@ -184,13 +184,53 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
         out += v
         out += q[..., :1] * t
         return out
-    w = q[..., :1]
-    u = q[..., 1:]
-    t = cross(u, v)
-    t *= 2.0
-    out = cross(u, t)
-    out += v
-    out += w * t
+    sh = np.broadcast_shapes(q.shape[:-1], v.shape[:-1])
+    if not sh:                                     # one rotation of one vector
+        t = cross(q[1:], v)
+        t *= 2.0
+        return cross(q[1:], t) + v + q[0] * t
+    # t = 2 u x v, out = v + w t + u x t (a component at a time: no broadcast of w over xyz)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
+    t = np.empty((3,) + sh)
+    tmp, acc = np.empty(sh), np.empty(sh)
+    out = np.empty(sh + (3,))
+    for i, (p1, s1, p2, s2) in enumerate(((y, vz, z, vy), (z, vx, x, vz), (x, vy, y, vx))):
+        np.multiply(p1, s1, out=t[i])
+        np.multiply(p2, s2, out=tmp)
+        t[i] -= tmp
+        t[i] *= 2.0
+    tx, ty, tz = t
+    for i, (p1, s1, p2, s2, ti, vi) in enumerate(((y, tz, z, ty, tx, vx), (z, tx, x, tz, ty, vy),
+                                                  (x, ty, y, tx, tz, vz))):
+        np.multiply(p1, s1, out=acc)
+        np.multiply(p2, s2, out=tmp)
+        acc -= tmp
+        acc += vi
+        np.multiply(w, ti, out=tmp)
+        np.add(acc, tmp, out=out[..., i])
+    return out
+
+
+def scale(v: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """v * s[..., None]: vectors (..., k) times a number each (...), a
+    component at a time (numpy is slow at broadcasting over a short last
+    axis); the same products."""
+    s = np.asarray(s)
+    shape = np.broadcast_shapes(v.shape, s.shape + (1,))
+    out = np.empty(shape, dtype=np.result_type(v, s))
+    for i in range(shape[-1]):
+        np.multiply(v[..., i if v.shape[-1] > 1 else 0], s, out=out[..., i])
+    return out
+
+
+def unscale(v: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """v / s[..., None], a component at a time (see scale); the same quotients."""
+    s = np.asarray(s)
+    shape = np.broadcast_shapes(v.shape, s.shape + (1,))
+    out = np.empty(shape, dtype=np.result_type(v, s))
+    for i in range(shape[-1]):
+        np.divide(v[..., i if v.shape[-1] > 1 else 0], s, out=out[..., i])
     return out
 
 

@@ -75,7 +75,8 @@ class SolveResult:
 
 
 def _unit(v):
-    return v / np.maximum(Q.norm(v)[..., None], 1e-12)
+    v = np.asarray(v)
+    return Q.unscale(v, np.maximum(Q.norm(v), 1e-12))
 
 
 def _timed(report, name):
