@@ -25,8 +25,9 @@ def identity(shape=()) -> np.ndarray:
 
 
 def normalize(q: np.ndarray) -> np.ndarray:
-    n = np.sqrt(np.einsum("...i,...i->...", q, q))[..., None]
-    return q / np.where(n > 0, n, 1.0)
+    q = np.asarray(q)
+    n = np.sqrt(np.einsum("...i,...i->...", q, q))
+    return unscale(q, np.where(n > 0, n, 1.0))
 
 
 def conj(q: np.ndarray) -> np.ndarray:
@@ -175,6 +176,12 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
         return v @ np.swapaxes(to_matrix(q[..., 0, :]), -1, -2)
     if v.ndim == 1 and q.ndim > 1:
         return _rotate_const(q, v)
+    if _one_per_row(q, v) and q.ndim == 3:
+        # one vector per leading index (n, 1, 3) for (n, F, 4) rotations: a row at a time
+        out = np.empty(np.broadcast_shapes(q.shape[:-1], v.shape[:-1]) + (3,))
+        for i in range(q.shape[0]):
+            out[i] = _rotate_const(q[i], v[i if v.shape[0] > 1 else 0, 0])
+        return out
     if _one_per_row(q, v):
         # one vector c for many rotations: u x c is the matrix product u @ K(c)
         c = v[..., 0, :]
@@ -306,9 +313,9 @@ def from_frame(x: np.ndarray, y: np.ndarray, orthonormal: bool = False) -> np.nd
     off-diagonal difference: no branches; the error is about 1e-8 rad only
     within 1e-8 of a half turn. w >= 0."""
     if not orthonormal:
-        x = x / norm(x)[..., None]
-        y = y - dot(y, x)[..., None] * x
-        y = y / norm(y)[..., None]
+        x = unscale(x, norm(x))
+        y = y - scale(x, dot(y, x))
+        y = unscale(y, norm(y))
     z = cross(x, y)
     m00, m10, m20 = x[..., 0], x[..., 1], x[..., 2]
     m01, m11, m21 = y[..., 0], y[..., 1], y[..., 2]
@@ -341,16 +348,21 @@ def from_rotvec(rv: np.ndarray) -> np.ndarray:
     ang = norm(rv)
     half = 0.5 * ang
     s = np.where(ang > 1e-12, np.sin(half) / np.where(ang > 1e-12, ang, 1.0), 0.5 - ang * ang / 48.0)
-    return np.concatenate([np.cos(half)[..., None], rv * s[..., None]], axis=-1)
+    out = np.empty(rv.shape[:-1] + (4,))
+    out[..., 0] = np.cos(half)
+    for i in range(3):
+        np.multiply(rv[..., i], s, out=out[..., i + 1])
+    return out
 
 
 def to_rotvec(q: np.ndarray) -> np.ndarray:
-    q = q * np.where(q[..., :1] < 0, -1.0, 1.0)
-    v = q[..., 1:]
+    q = np.asarray(q)
+    sign = np.where(q[..., 0] < 0, -1.0, 1.0)
+    v = scale(q[..., 1:], sign)
     s = norm(v)
-    ang = 2.0 * np.arctan2(s, q[..., 0])
+    ang = 2.0 * np.arctan2(s, q[..., 0] * sign)
     k = np.where(s > 1e-12, ang / np.where(s > 1e-12, s, 1.0), 2.0)
-    return v * k[..., None]
+    return scale(v, k)
 
 
 def angle(q: np.ndarray) -> np.ndarray:
@@ -366,8 +378,8 @@ def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """The shortest rotation taking direction u to direction v (..., 3)."""
-    u = u / norm(u)[..., None]
-    v = v / norm(v)[..., None]
+    u = unscale(u, norm(u))
+    v = unscale(v, norm(v))
     c = dot(u, v)
     axis = cross(u, v)
     q = np.empty(np.broadcast_shapes(c.shape + (4,), axis.shape[:-1] + (4,)))
@@ -380,7 +392,7 @@ def between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
         small = norm(alt) < 1e-6
         alt = np.where(small[..., None], cross(u, np.array([0.0, 1.0, 0.0])), alt)
         q = np.where(opp[..., None], np.concatenate([np.zeros_like(c)[..., None], alt], -1), q)
-    return q / norm(q)[..., None]
+    return unscale(q, norm(q))
 
 
 def unroll(q: np.ndarray, axis: int = 0) -> np.ndarray:

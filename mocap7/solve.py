@@ -431,14 +431,18 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
     return loc, trans, irep
 
 
-def _bones(cal, wpos, wquat, sites):
+def _bones(cal, wpos, wquat, sites, positions=None):
     """The bones of the given sensor sites: rotation g = sensor * mount^-1 and
-    joint position = sensor - g mount offset. Returns {site: (g (F, 4), p (F, 3))}."""
+    joint position = sensor - g mount offset. Returns {site: (g (F, 4), p (F, 3))};
+    positions: the sites whose p is wanted (None: all; the others' p is None)."""
     all_sites = list(cal.sites)
     ks = [all_sites.index(x) for x in sites]
     g = Q.mul(np.swapaxes(wquat[:, ks], 0, 1), Q.conj(np.asarray(cal.mount_rot, dtype=float)[ks])[:, None])
-    p = np.swapaxes(wpos[:, ks], 0, 1) - Q.rotate(g, np.asarray(cal.mount_off, dtype=float)[ks][:, None])
-    return {x: (g[i], p[i]) for i, x in enumerate(sites)}
+    pi = [i for i, x in enumerate(sites) if positions is None or x in positions]
+    kp = [ks[i] for i in pi]
+    p = np.swapaxes(wpos[:, kp], 0, 1) - Q.rotate(g[pi], np.asarray(cal.mount_off, dtype=float)[kp][:, None])
+    ps = dict(zip(pi, p))
+    return {x: (g[i], ps.get(i)) for i, x in enumerate(sites)}
 
 
 def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep, threads=1) -> dict:
@@ -493,7 +497,7 @@ def _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T, irep) -> 
     r_leg = cal.ratios.get("leg", 1.0)
     r_sp = cal.ratios.get("spine", 1.0)
     sites = ["hip", "head", "left_hand", "right_hand", "left_foot", "right_foot"] + (["chest"] if chest_ok else [])
-    bones = _bones(cal, tg["wpos"], tg["wquat"], sites)
+    bones = _bones(cal, tg["wpos"], tg["wquat"], sites, positions=[x for x in sites if not x.endswith("_foot")])
     for side in ("left", "right"):
         tg[f"g_{side}_foot"] = bones[f"{side}_foot"][0]
     if opts.floor:
@@ -793,7 +797,12 @@ def _bend_chain(sk, top, bottom, D_top, D_bottom, grot_T, gpos_T, kin, target, i
 def _about_axis(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Rotations (F, 4) by angles (F,) about one unit axis (3,)."""
     h = 0.5 * angle
-    return np.concatenate([np.cos(h)[:, None], np.sin(h)[:, None] * axis], axis=1)
+    out = np.empty(h.shape + (4,))
+    out[:, 0] = np.cos(h)
+    sn = np.sin(h)
+    for i in range(3):
+        np.multiply(sn, axis[i], out=out[:, i + 1])
+    return out
 
 
 def _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_chest, sgn):
