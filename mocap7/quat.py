@@ -25,8 +25,9 @@ def identity(shape=()) -> np.ndarray:
 
 
 def normalize(q: np.ndarray) -> np.ndarray:
-    n = np.sqrt(np.einsum("...i,...i->...", q, q))[..., None]
-    return q / np.where(n > 0, n, 1.0)
+    q = np.asarray(q)
+    n = np.sqrt(np.einsum("...i,...i->...", q, q))
+    return unscale(q, np.where(n > 0, n, 1.0))
 
 
 def conj(q: np.ndarray) -> np.ndarray:
@@ -75,49 +76,81 @@ def mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return a @ _right_matrix(b[..., 0, :])
     if _one_per_row(b, a):
         return b @ _left_matrix(a[..., 0, :])
-    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = aw * bw - ax * bx - ay * by - az * bz
-    out[..., 1] = aw * bx + ax * bw + ay * bz - az * by
-    out[..., 2] = aw * by - ax * bz + ay * bw + az * bx
-    out[..., 3] = aw * bz + ax * by - ay * bx + az * bw
+    return _product(a, b, _MUL_TERMS)
+
+
+# The Hamilton product's four components as signed sums of a_i b_j, in this order:
+# component 0 of a*b is aw bw - ax bx - ay by - az bz, and so on.
+_MUL_TERMS = (((1, 0, 0), (-1, 1, 1), (-1, 2, 2), (-1, 3, 3)),
+              ((1, 0, 1), (1, 1, 0), (1, 2, 3), (-1, 3, 2)),
+              ((1, 0, 2), (-1, 1, 3), (1, 2, 0), (1, 3, 1)),
+              ((1, 0, 3), (1, 1, 2), (-1, 2, 1), (1, 3, 0)))
+# conj(a) * b
+_INV_MUL_TERMS = (((1, 0, 0), (1, 1, 1), (1, 2, 2), (1, 3, 3)),
+                  ((1, 0, 1), (-1, 1, 0), (-1, 2, 3), (1, 3, 2)),
+                  ((1, 0, 2), (1, 1, 3), (-1, 2, 0), (-1, 3, 1)),
+                  ((1, 0, 3), (-1, 1, 2), (1, 2, 1), (-1, 3, 0)))
+
+
+def _product(a, b, terms):
+    """out[..., i] = sum of sign * a[..., j] * b[..., k] over terms[i] (left to
+    right), with two scratch arrays reused: the arithmetic of the written-out
+    expressions, fewer temporaries."""
+    shape = np.broadcast_shapes(a.shape, b.shape)
+    out = np.empty(shape)
+    acc = np.empty(shape[:-1])
+    tmp = np.empty(shape[:-1])
+    for i, row in enumerate(terms):
+        (_, j, k), *rest = row
+        np.multiply(a[..., j], b[..., k], out=acc)
+        for n, (sign, j, k) in enumerate(rest):
+            np.multiply(a[..., j], b[..., k], out=tmp)
+            last = n == len(rest) - 1
+            dst = out[..., i] if last else acc
+            (np.add if sign > 0 else np.subtract)(acc, tmp, out=dst)
     return out
 
 
 def cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Cross product over the last axis (..., 3), faster than np.cross on big arrays."""
-    ux, uy, uz = u[..., 0], u[..., 1], u[..., 2]
-    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
-    out = np.empty(np.broadcast_shapes(u.shape, v.shape))
-    out[..., 0] = uy * vz - uz * vy
-    out[..., 1] = uz * vx - ux * vz
-    out[..., 2] = ux * vy - uy * vx
+    shape = np.broadcast_shapes(u.shape, v.shape)
+    out = np.empty(shape)
+    acc = np.empty(shape[:-1])
+    tmp = np.empty(shape[:-1])
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):       # out_i = u_j v_k - u_k v_j
+        np.multiply(u[..., j], v[..., k], out=acc)
+        np.multiply(u[..., k], v[..., j], out=tmp)
+        np.subtract(acc, tmp, out=out[..., i])
     return out
 
 
 def dot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Dot product over the last axis."""
-    return np.einsum("...i,...i->...", u, v)
+    """Dot product over the last axis (the components' products summed in
+    order, faster than einsum on short vectors)."""
+    u, v = np.asarray(u), np.asarray(v)
+    n = u.shape[-1]
+    if n != v.shape[-1] or n > 4 or u.dtype != v.dtype or u.dtype.kind != "f":
+        return np.einsum("...i,...i->...", u, v)
+    out = u[..., 0] * v[..., 0]
+    if n > 1:
+        tmp = np.empty_like(out)
+        for i in range(1, n):
+            np.multiply(u[..., i], v[..., i], out=tmp)
+            out += tmp
+    return out
 
 
 def norm(v: np.ndarray) -> np.ndarray:
     """Euclidean norm over the last axis (faster than np.linalg.norm)."""
-    return np.sqrt(np.einsum("...i,...i->...", v, v))
+    out = dot(v, v)
+    return np.sqrt(out, out=out) if isinstance(out, np.ndarray) and out.ndim else np.sqrt(out)
 
 
 def inv_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """conj(a) * b (the conjugate folded into the product's signs)."""
     if a.ndim == 1 or b.ndim == 1 or _one_per_row(a, b) or _one_per_row(b, a):
         return mul(conj(a), b)
-    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = aw * bw + ax * bx + ay * by + az * bz
-    out[..., 1] = aw * bx - ax * bw - ay * bz + az * by
-    out[..., 2] = aw * by + ax * bz - ay * bw - az * bx
-    out[..., 3] = aw * bz - ax * by + ay * bx - az * bw
-    return out
+    return _product(a, b, _INV_MUL_TERMS)
 
 
 def mul_inv(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -141,22 +174,96 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
         return v @ to_matrix(q).T
     if _one_per_row(v, q):
         return v @ np.swapaxes(to_matrix(q[..., 0, :]), -1, -2)
-    if v.ndim == 1 and q.ndim > 1 or _one_per_row(q, v):
+    if v.ndim == 1 and q.ndim > 1:
+        return _rotate_const(q, v)
+    if _one_per_row(q, v) and q.ndim == 3:
+        # one vector per leading index (n, 1, 3) for (n, F, 4) rotations: a row at a time
+        out = np.empty(np.broadcast_shapes(q.shape[:-1], v.shape[:-1]) + (3,))
+        for i in range(q.shape[0]):
+            out[i] = _rotate_const(q[i], v[i if v.shape[0] > 1 else 0, 0])
+        return out
+    if _one_per_row(q, v):
         # one vector c for many rotations: u x c is the matrix product u @ K(c)
-        c = v if v.ndim == 1 else v[..., 0, :]
+        c = v[..., 0, :]
         u = q[..., 1:]
         t = u @ (2.0 * _cross_matrix(c))
         out = cross(u, t)
-        out += c if v.ndim == 1 else v
+        out += v
         out += q[..., :1] * t
         return out
-    w = q[..., :1]
-    u = q[..., 1:]
-    t = cross(u, v)
-    t *= 2.0
-    out = cross(u, t)
-    out += v
-    out += w * t
+    sh = np.broadcast_shapes(q.shape[:-1], v.shape[:-1])
+    if not sh:                                     # one rotation of one vector
+        t = cross(q[1:], v)
+        t *= 2.0
+        return cross(q[1:], t) + v + q[0] * t
+    # t = 2 u x v, out = v + w t + u x t (a component at a time: no broadcast of w over xyz)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
+    t = np.empty((3,) + sh)
+    tmp, acc = np.empty(sh), np.empty(sh)
+    out = np.empty(sh + (3,))
+    for i, (p1, s1, p2, s2) in enumerate(((y, vz, z, vy), (z, vx, x, vz), (x, vy, y, vx))):
+        np.multiply(p1, s1, out=t[i])
+        np.multiply(p2, s2, out=tmp)
+        t[i] -= tmp
+        t[i] *= 2.0
+    tx, ty, tz = t
+    for i, (p1, s1, p2, s2, ti, vi) in enumerate(((y, tz, z, ty, tx, vx), (z, tx, x, tz, ty, vy),
+                                                  (x, ty, y, tx, tz, vz))):
+        np.multiply(p1, s1, out=acc)
+        np.multiply(p2, s2, out=tmp)
+        acc -= tmp
+        acc += vi
+        np.multiply(w, ti, out=tmp)
+        np.add(acc, tmp, out=out[..., i])
+    return out
+
+
+def scale(v: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """v * s[..., None]: vectors (..., k) times a number each (...), a
+    component at a time (numpy is slow at broadcasting over a short last
+    axis); the same products."""
+    s = np.asarray(s)
+    shape = np.broadcast_shapes(v.shape, s.shape + (1,))
+    out = np.empty(shape, dtype=np.result_type(v, s))
+    for i in range(shape[-1]):
+        np.multiply(v[..., i if v.shape[-1] > 1 else 0], s, out=out[..., i])
+    return out
+
+
+def unscale(v: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """v / s[..., None], a component at a time (see scale); the same quotients."""
+    s = np.asarray(s)
+    shape = np.broadcast_shapes(v.shape, s.shape + (1,))
+    out = np.empty(shape, dtype=np.result_type(v, s))
+    for i in range(shape[-1]):
+        np.divide(v[..., i if v.shape[-1] > 1 else 0], s, out=out[..., i])
+    return out
+
+
+def _rotate_const(q: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """rotate(q, c) of one vector c (3,) by many rotations q (..., 4):
+    t = 2 u x c (c's components as numbers), out = c + w t + u x t."""
+    cx, cy, cz = (float(e) for e in c)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    sh = q.shape[:-1]
+    out = np.empty(sh + (3,))
+    tmp, acc = np.empty(sh), np.empty(sh)
+    t = np.empty((3,) + sh)
+    for i, (p1, s1, p2, s2) in enumerate(((y, 2.0 * cz, z, 2.0 * cy), (z, 2.0 * cx, x, 2.0 * cz),
+                                          (x, 2.0 * cy, y, 2.0 * cx))):
+        np.multiply(p1, s1, out=t[i])
+        np.multiply(p2, s2, out=tmp)
+        t[i] -= tmp
+    tx, ty, tz = t
+    for i, (p1, s1, p2, s2, ti, ci) in enumerate(((y, tz, z, ty, tx, cx), (z, tx, x, tz, ty, cy),
+                                                  (x, ty, y, tx, tz, cz))):
+        np.multiply(p1, s1, out=acc)
+        np.multiply(p2, s2, out=tmp)
+        acc -= tmp
+        np.multiply(w, ti, out=tmp)
+        acc += tmp
+        np.add(acc, ci, out=out[..., i])
     return out
 
 
@@ -206,9 +313,9 @@ def from_frame(x: np.ndarray, y: np.ndarray, orthonormal: bool = False) -> np.nd
     off-diagonal difference: no branches; the error is about 1e-8 rad only
     within 1e-8 of a half turn. w >= 0."""
     if not orthonormal:
-        x = x / norm(x)[..., None]
-        y = y - dot(y, x)[..., None] * x
-        y = y / norm(y)[..., None]
+        x = unscale(x, norm(x))
+        y = y - scale(x, dot(y, x))
+        y = unscale(y, norm(y))
     z = cross(x, y)
     m00, m10, m20 = x[..., 0], x[..., 1], x[..., 2]
     m01, m11, m21 = y[..., 0], y[..., 1], y[..., 2]
@@ -241,16 +348,21 @@ def from_rotvec(rv: np.ndarray) -> np.ndarray:
     ang = norm(rv)
     half = 0.5 * ang
     s = np.where(ang > 1e-12, np.sin(half) / np.where(ang > 1e-12, ang, 1.0), 0.5 - ang * ang / 48.0)
-    return np.concatenate([np.cos(half)[..., None], rv * s[..., None]], axis=-1)
+    out = np.empty(rv.shape[:-1] + (4,))
+    out[..., 0] = np.cos(half)
+    for i in range(3):
+        np.multiply(rv[..., i], s, out=out[..., i + 1])
+    return out
 
 
 def to_rotvec(q: np.ndarray) -> np.ndarray:
-    q = q * np.where(q[..., :1] < 0, -1.0, 1.0)
-    v = q[..., 1:]
+    q = np.asarray(q)
+    sign = np.where(q[..., 0] < 0, -1.0, 1.0)
+    v = scale(q[..., 1:], sign)
     s = norm(v)
-    ang = 2.0 * np.arctan2(s, q[..., 0])
+    ang = 2.0 * np.arctan2(s, q[..., 0] * sign)
     k = np.where(s > 1e-12, ang / np.where(s > 1e-12, s, 1.0), 2.0)
-    return v * k[..., None]
+    return scale(v, k)
 
 
 def angle(q: np.ndarray) -> np.ndarray:
@@ -266,8 +378,8 @@ def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """The shortest rotation taking direction u to direction v (..., 3)."""
-    u = u / norm(u)[..., None]
-    v = v / norm(v)[..., None]
+    u = unscale(u, norm(u))
+    v = unscale(v, norm(v))
     c = dot(u, v)
     axis = cross(u, v)
     q = np.empty(np.broadcast_shapes(c.shape + (4,), axis.shape[:-1] + (4,)))
@@ -280,7 +392,7 @@ def between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
         small = norm(alt) < 1e-6
         alt = np.where(small[..., None], cross(u, np.array([0.0, 1.0, 0.0])), alt)
         q = np.where(opp[..., None], np.concatenate([np.zeros_like(c)[..., None], alt], -1), q)
-    return q / norm(q)[..., None]
+    return unscale(q, norm(q))
 
 
 def unroll(q: np.ndarray, axis: int = 0) -> np.ndarray:

@@ -35,6 +35,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.ndimage import uniform_filter1d
 
 from . import calibrate as C
 from . import clean as CL
@@ -77,7 +78,8 @@ class SolveResult:
 
 
 def _unit(v):
-    return v / np.maximum(Q.norm(v)[..., None], 1e-12)
+    v = np.asarray(v)
+    return Q.unscale(v, np.maximum(Q.norm(v), 1e-12))
 
 
 def _timed(report, name):
@@ -398,8 +400,8 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
     F = wpos.shape[0]
     block = block or IK_BLOCK
     irep: dict = {}
-    tg = _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep)
     workers = opts.workers if opts.workers and opts.workers > 0 else parallel.default_workers(F)
+    tg = _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep, threads=min(workers, 2))
     alloc = parallel.shared_empty if workers > 1 else np.empty
     loc = alloc((F, sk.n, 4))
     trans = alloc((F, sk.n, 3))
@@ -432,17 +434,21 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
     return loc, trans, irep
 
 
-def _bones(cal, wpos, wquat, sites):
+def _bones(cal, wpos, wquat, sites, positions=None):
     """The bones of the given sensor sites: rotation g = sensor * mount^-1 and
-    joint position = sensor - g mount offset. Returns {site: (g (F, 4), p (F, 3))}."""
+    joint position = sensor - g mount offset. Returns {site: (g (F, 4), p (F, 3))};
+    positions: the sites whose p is wanted (None: all; the others' p is None)."""
     all_sites = list(cal.sites)
     ks = [all_sites.index(x) for x in sites]
     g = Q.mul(np.swapaxes(wquat[:, ks], 0, 1), Q.conj(np.asarray(cal.mount_rot, dtype=float)[ks])[:, None])
-    p = np.swapaxes(wpos[:, ks], 0, 1) - Q.rotate(g, np.asarray(cal.mount_off, dtype=float)[ks][:, None])
-    return {x: (g[i], p[i]) for i, x in enumerate(sites)}
+    pi = [i for i, x in enumerate(sites) if positions is None or x in positions]
+    kp = [ks[i] for i in pi]
+    p = np.swapaxes(wpos[:, kp], 0, 1) - Q.rotate(g[pi], np.asarray(cal.mount_off, dtype=float)[kp][:, None])
+    ps = dict(zip(pi, p))
+    return {x: (g[i], ps.get(i)) for i, x in enumerate(sites)}
 
 
-def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep) -> dict:
+def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep, threads=1) -> dict:
     """The targets that look along time, for the whole take: the feet (foot
     lock). The rest is made per block (_block_targets).
 
@@ -450,19 +456,36 @@ def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep) 
     by 1/r_leg (the root travels with the leg-length ratio), the trunk's
     targets relative to the hips by 1/r_spine; the hands relative to the
     shoulders by 1/r_arm (in the IK, where the shoulders are known). All
-    ratios 1: the identity."""
+    ratios 1: the identity. threads: the two feet in two threads if > 1."""
     grot_T, gpos_T = _tpose_m(character)
     r_leg = cal.ratios.get("leg", 1.0)
     irep["ratios"] = dict(cal.ratios)
     tg: dict = {"wpos": wpos, "wquat": wquat}
     sites = list(cal.sites)
-    for side in ("left", "right"):
+
+    def ankle(side):
         # the ankle: sensor - (sensor * mount^-1) offset = sensor - sensor (mount^-1 offset)
         k = sites.index(f"{side}_foot")
         c = Q.rotate(Q.conj(np.asarray(cal.mount_rot[k], dtype=float)), np.asarray(cal.mount_off[k], dtype=float))
-        p_ankle = (wpos[:, k] - Q.rotate(wquat[:, k], c)) / r_leg
+        p_ankle = np.empty((wpos.shape[0], 3))
+        for a in range(0, wpos.shape[0], TAKE_CHUNK):      # in chunks that stay in the cache
+            b = a + TAKE_CHUNK
+            p_ankle[a:b] = (wpos[a:b, k] - Q.rotate(wquat[a:b, k], c)) / r_leg
+        contact = None
         if opts.foot_lock:
-            p_ankle, contact = _foot_lock(p_ankle, rate_hz)
+            p_ankle, contact = _foot_lock(p_ankle, rate_hz, inplace=True)
+        return p_ankle, contact
+
+    sides = ("left", "right")
+    if threads > 1:
+        # the feet are independent and numpy lets go of the GIL in its loops: one thread each
+        from concurrent.futures import ThreadPoolExecutor
+        with ThreadPoolExecutor(2) as ex:
+            res = list(ex.map(ankle, sides))
+    else:
+        res = [ankle(side) for side in sides]
+    for side, (p_ankle, contact) in zip(sides, res):
+        if contact is not None:
             irep[f"{side}_foot_contact_fraction"] = round(float(contact.mean()), 4)
         tg[f"p_{side}_ankle"] = p_ankle
         tg[f"pts_{side}_foot"] = tuple(_foot_points(character, side, gpos_T, grot_T))   # (not sliced per block)
@@ -477,7 +500,7 @@ def _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T, irep) -> 
     r_leg = cal.ratios.get("leg", 1.0)
     r_sp = cal.ratios.get("spine", 1.0)
     sites = ["hip", "head", "left_hand", "right_hand", "left_foot", "right_foot"] + (["chest"] if chest_ok else [])
-    bones = _bones(cal, tg["wpos"], tg["wquat"], sites)
+    bones = _bones(cal, tg["wpos"], tg["wquat"], sites, positions=[x for x in sites if not x.endswith("_foot")])
     for side in ("left", "right"):
         tg[f"g_{side}_foot"] = bones[f"{side}_foot"][0]
     if opts.floor:
@@ -591,6 +614,9 @@ def _ik_block(character, cal, tg, opts, chest_ok, loc, trans, tpose_m=None, keep
         irep[f"{k}_unreach"] = v
     kin.write_into(loc, trans, um, keep)
     return irep
+
+
+WRITE_CHUNK = 512  # frames per pass of _Kin.write_into (J joints x 4 x 8 bytes a frame: ~45 KB)
 
 
 class _Lazy:
@@ -717,9 +743,18 @@ class _Kin:
         """The locals and translations of this block, frames `keep`, into loc
         (frames, J, 4) and trans (frames, J, 3, in units of um metres): the
         joints the IK set, and the T-pose for the others."""
+        src = []
         for j in range(self.sk.n):
             q = self.L.get(j)
-            loc[:, j] = self.tl[j] if q is None else (q[keep] if q.ndim > 1 else q)
+            src.append(self.tl[j] if q is None else (q[keep] if q.ndim > 1 else q))
+        # each joint's column is a strided write across the frames: a chunk of frames at a
+        # time keeps the rows being filled in the cache (one pass over memory, not one per joint)
+        n = loc.shape[0]
+        for c0 in range(0, n, WRITE_CHUNK):
+            c1 = min(n, c0 + WRITE_CHUNK)
+            dst = loc[c0:c1]
+            for j, q in enumerate(src):
+                dst[:, j] = q if q.ndim == 1 else q[c0:c1]
         trans[:] = self.sk.offsets                      # the offsets, in the character units
         for j, t in self.T.items():
             trans[:, j] = (t[keep] if t.ndim > 1 else t) / um
@@ -765,7 +800,12 @@ def _bend_chain(sk, top, bottom, D_top, D_bottom, grot_T, gpos_T, kin, target, i
 def _about_axis(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Rotations (F, 4) by angles (F,) about one unit axis (3,)."""
     h = 0.5 * angle
-    return np.concatenate([np.cos(h)[:, None], np.sin(h)[:, None] * axis], axis=1)
+    out = np.empty(h.shape + (4,))
+    out[:, 0] = np.cos(h)
+    sn = np.sin(h)
+    for i in range(3):
+        np.multiply(sn, axis[i], out=out[:, i + 1])
+    return out
 
 
 def _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_chest, sgn):
@@ -968,6 +1008,12 @@ def _swivel_box(rate_hz: float) -> int:
     return max(1, w | 1)
 
 
+def _moving_mean_frames(x, n):
+    """calibrate.moving_mean along the last axis (frames), in one C pass
+    (scipy's uniform filter, the ends repeated)."""
+    return uniform_filter1d(x, n, axis=-1, mode="nearest")
+
+
 def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft, K=SWIVEL_SAMPLES, box=1,
                      prior=None):
     """The elbow's swivel that makes the wrist's rotation the most probable.
@@ -1039,10 +1085,10 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
 
         # averaged as functions of psi = phi + shift, then back in each frame's own phi
         # (only differences of shift matter)
-        ct = np.moveaxis(turned(coef, 1.0), -1, 0)
+        ct = turned(coef, 1.0)
         for _ in range(3):
-            ct = C.moving_mean(ct, box)
-        coef = turned(np.moveaxis(ct, 0, -1), -1.0)
+            ct = _moving_mean_frames(ct, box)
+        coef = turned(ct, -1.0)
     psis = np.linspace(0, 2 * np.pi, K, endpoint=False)    # candidates in the frame's own phi
     ex = (slice(None),) + (None,) * shift.ndim
     cph, sph = np.cos(psis)[ex], np.sin(psis)[ex]
@@ -1082,7 +1128,7 @@ def _contact_anchor(seg: np.ndarray, k: int) -> np.ndarray:
     return (c[hi] - c[lo]) / (hi - lo)[:, None]
 
 
-def _foot_lock(p_ankle, rate_hz):
+def _foot_lock(p_ankle, rate_hz, inplace=False):
     """Pin the ankle while the foot is planted; smooth release.
 
     Planted: ankle speed below 0.15 m/s and height within 4 cm of the foot's
@@ -1090,9 +1136,10 @@ def _foot_lock(p_ankle, rate_hz):
     or in a contact longer than FOOT_DRIFT_S its mean over that time (a foot
     that stands for seconds shifts and rolls a little with the weight on it:
     a pin to the whole contact's mean bends a straight knee by its error);
-    the transition blends over 0.1 s."""
+    the transition blends over 0.1 s. inplace: the targets are written into
+    p_ankle (and it is returned)."""
     F = p_ankle.shape[0]
-    v = np.linalg.norm(np.gradient(p_ankle, axis=0), axis=-1) * rate_hz
+    v = _speed(p_ankle, rate_hz)
     low = np.percentile(p_ankle[:, 1], 5)
     planted = (v < 0.15) & (p_ankle[:, 1] < low + 0.04)
     # remove one-frame blips
@@ -1101,7 +1148,7 @@ def _foot_lock(p_ankle, rate_hz):
     edges = np.diff(np.concatenate([[0], pl.astype(int), [0]]))
     starts = np.nonzero(edges == 1)[0]
     ends = np.nonzero(edges == -1)[0]
-    out = p_ankle.copy()
+    out = p_ankle if inplace else p_ankle.copy()
     wgt = np.zeros(F)
     anchor = np.zeros((F, 3))
     n = max(int(round(0.1 * rate_hz)), 1)
@@ -1124,8 +1171,34 @@ def _foot_lock(p_ankle, rate_hz):
         anchor[lo:hi][upd] = m[upd]
         wgt[lo:hi] = np.maximum(wgt[lo:hi], ramp)
     # pin only the horizontal motion fully; keep vertical from the sensor but never below the contact level
-    tgt = out * (1 - wgt[:, None]) + anchor * wgt[:, None]
-    return tgt, pl
+    # (the blend only where a contact weighs: elsewhere it is the sensor's position itself)
+    on = np.flatnonzero(wgt)
+    w_on = wgt[on, None]
+    out[on] = out[on] * (1 - w_on) + anchor[on] * w_on
+    return out, pl
+
+
+TAKE_CHUNK = 4096   # frames per step of the whole-take loops (the arrays of a step stay in the cache)
+
+
+def _speed(p, rate_hz):
+    """|np.gradient(p, axis=0)| * rate_hz for positions (F, 3) (F >= 2), a
+    chunk of frames at a time (the same operations, in the cache)."""
+    F = p.shape[0]
+    v = np.empty(F)
+    for a in range(0, F, TAKE_CHUNK):
+        b = min(F, a + TAKE_CHUNK)
+        lo, hi = max(a, 1), min(b, F - 1)            # central differences on the inside frames
+        d = np.empty((b - a, 3))
+        d[lo - a:hi - a] = (p[lo + 1:hi + 1] - p[lo - 1:hi - 1]) / 2.0
+        if a == 0:
+            d[0] = p[1] - p[0]
+        if b == F:
+            d[-1] = p[-1] - p[-2]
+        d *= d
+        np.sqrt(d.sum(axis=-1), out=v[a:b])
+    v *= rate_hz
+    return v
 
 
 # ====================================================================== files
