@@ -48,21 +48,30 @@ _PATH = os.path.join(os.path.dirname(__file__), "data", "swivel_prior.json")
 # the monomials of (x, y, z) of degree 2 and 3, as index triples (i <= j <= k) into (x, y, z)
 _DEG2 = np.array([(i, j) for i in range(3) for j in range(i, 3)]).T                        # (2, 6)
 _DEG3 = np.array([(i, j, k) for i in range(3) for j in range(i, 3) for k in range(j, 3)]).T   # (3, 10)
+_PAIR = np.full((3, 3), -1)
+for _r, (_i, _j) in enumerate(_DEG2.T):
+    _PAIR[_i, _j] = _r                 # the row (after the first 4) of x_i x_j
 
 
 def features(h: np.ndarray, f: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """phi (N, 44) from h, f, n (N, 3) (a left arm's, in the chest frame):
+    """phi (N, 44) from h, f, n (N, 3) (a left limb's, in the body frame):
     1, h, the monomials of degree 2 and 3, f, n, then f and n times each h_i.
-    (Made feature by feature, contiguous, and returned as a transposed view.)"""
-    hT = np.ascontiguousarray(h.T)
-    fnT = np.concatenate([f.T, n.T], axis=0)                            # (6, N)
-    out = np.empty((N_FEATURES, h.shape[0]))
+    (Made feature by feature, each a contiguous row of a (44, N) array,
+    returned as its transposed view.)"""
+    N = h.shape[0]
+    out = np.empty((N_FEATURES, N))
     out[0] = 1.0
-    out[1:4] = hT
-    out[4:10] = hT[_DEG2[0]] * hT[_DEG2[1]]
-    np.multiply(out[4:10][[0, 0, 0, 1, 1, 2, 3, 3, 4, 5]], hT[_DEG3[2]], out=out[10:20])
-    out[26:44].reshape(6, 3, -1)[:] = fnT[:, None] * hT[None]
-    out[20:26] = fnT
+    out[1:4] = h.T
+    out[20:23] = f.T
+    out[23:26] = n.T
+    x = out[1:4]
+    for r, (i, j) in enumerate(_DEG2.T):
+        np.multiply(x[i], x[j], out=out[4 + r])
+    for r, (i, j, k) in enumerate(_DEG3.T):
+        np.multiply(out[4 + _PAIR[i, j]], x[k], out=out[10 + r])
+    for a in range(6):
+        for i in range(3):
+            np.multiply(out[20 + a], x[i], out=out[26 + 3 * a + i])
     return out.T
 
 
@@ -73,33 +82,45 @@ def _mirror(side) -> np.ndarray:
 
 
 def limb_features(D_body, base, end, D_end, reach, dir2_T, hinge_T, side) -> np.ndarray:
-    """phi (F, 44) of one limb, or (n, F, 44) of n limbs stacked on a leading
-    axis (then reach, side (n,) and dir2_T, hinge_T (n, 3)). D_body (F, 4)
-    (the chest for arms, the pelvis for legs), D_end ([n,] F, 4): rotations
-    from the T-pose; base, end ([n,] F, 3) metres (shoulder and wrist, hip
-    and ankle); reach: upper + lower bone length; dir2_T, hinge_T: the lower
-    bone's direction and the middle joint's hinge axis in the T-pose; side +1
-    for a left limb, -1 for a right one (mirrored)."""
-    m = _mirror(side)
+    """phi (N, 44) of one limb (N = F frames) or of n limbs stacked on a
+    leading axis (N = n F, limb by limb; then reach, side (n,) and dir2_T,
+    hinge_T (n, 3)). D_body (F, 4) (the chest for arms, the pelvis for legs),
+    D_end ([n,] F, 4): rotations from the T-pose; base, end ([n,] F, 3)
+    metres (shoulder and wrist, hip and ankle); reach: upper + lower bone
+    length; dir2_T, hinge_T: the lower bone's direction and the middle
+    joint's hinge axis in the T-pose; side +1 for a left limb, -1 for a
+    right one (mirrored). (phi is the transposed view of a feature-major
+    array: phi.T is contiguous.)"""
     side = np.asarray(side, dtype=float)
-    ex = (slice(None),) * (m.ndim - 1) + (None,)          # per arm -> per frame
+    reach = np.asarray(reach, dtype=float)
+    one = side.ndim == 0
+    ex = (None,) if one else (slice(None), None)          # per limb -> per frame
     Dci = Q.conj(D_body)
-    h = Q.rotate(Dci, end - base) * (m / np.asarray(reach, dtype=float)[..., None])[ex]
+    h = Q.rotate(Dci, end - base)
     D = Q.mul(Dci, D_end)
-    f = Q.rotate(D, np.asarray(dir2_T, dtype=float)[ex]) * m[ex]
-    n = Q.rotate(D, np.asarray(hinge_T, dtype=float)[ex]) * (m * side[..., None])[ex]
-    shape = h.shape[:-1]
-    return features(h.reshape(-1, 3), f.reshape(-1, 3), n.reshape(-1, 3)).reshape(shape + (N_FEATURES,))
+    f = Q.rotate(D, np.asarray(dir2_T, dtype=float)[ex])
+    n = Q.rotate(D, np.asarray(hinge_T, dtype=float)[ex])
+    # mirror the right limbs (x of positions and directions; an axis also flips as a whole)
+    # and scale the place by the reach, in place (a limb, a component at a time)
+    for i, sd in enumerate(side.reshape(-1)):
+        hi, fi, ni = (h, f, n) if one else (h[i], f[i], n[i])
+        hi *= 1.0 / float(reach.reshape(-1)[i])
+        if sd < 0:
+            hi[:, 0] *= -1.0
+            fi[:, 0] *= -1.0
+            ni[:, 1:] *= -1.0
+    return features(h.reshape(-1, 3), f.reshape(-1, 3), n.reshape(-1, 3))
 
 
 def predict(W: np.ndarray, phi: np.ndarray, D_body: np.ndarray, side) -> np.ndarray:
     """The middle joint's direction ([n,] F, 3) in the world (length at most
-    1) from the features of limb_features (same stacking)."""
+    1) from the features of limb_features (the same limbs)."""
     m = _mirror(side)
     ex = (slice(None),) * (m.ndim - 1) + (None,)
-    t = Q.rotate(D_body, (phi @ W) * m[ex])
-    ln = np.sqrt(np.einsum("...i,...i->...", t, t))
-    return t / np.maximum(ln, 1.0)[..., None]
+    t = (W.T @ phi.T).T.reshape(m.shape[:-1] + D_body.shape[:-1] + (3,))   # one matrix product, feature-major
+    t = Q.rotate(D_body, t * m[ex])
+    ln = np.sqrt(Q.dot(t, t))
+    return Q.unscale(t, np.maximum(ln, 1.0))
 
 
 def fit(phi: np.ndarray, target: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
