@@ -26,9 +26,11 @@ def soft_reach(d: np.ndarray, d_max: np.ndarray, soft: float) -> np.ndarray:
 
     Below d_max - soft the distance is unchanged; above it approaches d_max
     asymptotically (C1), so a target moving past full extension straightens
-    the limb smoothly instead of popping."""
-    if soft <= 0:
+    the limb smoothly instead of popping. soft may be an array that
+    broadcasts against d (a zone per limb; 0: a hard stop, to 1e-9 m)."""
+    if np.all(np.asarray(soft) <= 0):
         return np.minimum(d, d_max)
+    soft = np.maximum(soft, 1e-9)
     k = d_max - soft
     over = np.maximum(d - k, 0.0)
     return np.where(d < k, d, k + soft * (1.0 - np.exp(-over / soft)))

@@ -64,7 +64,8 @@ class SolveOptions:
     to_s: float | None = None
     fps: float | None = None
     forearm_twist: float = 0.6         # share of the hand's twist the forearm takes
-    soft_reach_m: float = 0.008
+    soft_reach_m: float = 0.008        # the arms' soft reach (ik.soft_reach)
+    leg_soft_reach_m: float = 0.004    # the legs'
     max_fill_s: float = 0.5
     workers: int = 0                   # IK processes; 0: as many as the take is worth (parallel.default_workers)
 
@@ -602,14 +603,15 @@ def _ik_block(character, cal, tg, opts, chest_ok, loc, trans, tpose_m=None, keep
                 fk_from(j)          # the clavicle moved: refresh down to the shoulder
         limbs.append(dict(a=ua, b=fa, c=hd, target=p_wrist, g_end=g_hand, kind="arm", D_body=D_c,
                           twist_share=opts.forearm_twist, normal_end=tg.get(f"n_{side}_arm"),
-                          swivel=opts.elbow_swivel, name=f"{side}_arm", prior_weight=opts.elbow_prior))
+                          swivel=opts.elbow_swivel, name=f"{side}_arm", prior_weight=opts.elbow_prior,
+                          soft=opts.soft_reach_m))
     for side in ("left", "right"):
         limbs.append(dict(a=roles[f"{side}_upper_leg"], b=roles[f"{side}_lower_leg"], c=roles[f"{side}_foot"],
                           target=tg[f"p_{side}_ankle"], g_end=tg[f"g_{side}_foot"], kind="leg", D_body=D_h,
                           twist_share=0.0, normal_end=tg[f"n_{side}_leg"], swivel="normal",
-                          name=f"{side}_leg", prior_weight=opts.knee_prior))
+                          name=f"{side}_leg", prior_weight=opts.knee_prior, soft=opts.leg_soft_reach_m))
     reach: dict = {}
-    _solve_limbs(sk, limbs, grot_T, gpos_T, kin, opts.soft_reach_m, reach, box)
+    _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box)
     for k, v in reach.items():
         irep[f"{k}_unreach"] = v
     kin.write_into(loc, trans, um, keep)
@@ -835,7 +837,7 @@ BEND_MOTION = {"arm": (0.0, 0.0, 1.0), "leg": (0.0, 0.0, -1.0)}   # T-pose: elbo
 POLE = {"arm": (0.0, -1.0, -0.3), "leg": (0.0, 0.0, 1.0)}         # body-relative: elbows down and back, knees forward
 
 
-def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach, box=1):
+def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
     """Two-bone IK of several limbs at once, stacked on a leading axis.
 
     Each limb is a dict: joints a (base), b (middle), c (end), target (F, 3)
@@ -844,7 +846,8 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach, box=1):
     twist_share (of the end's twist given to the lower bone), normal_end
     (F, 3) the paper's normal vector, swivel ("wrist": the most probable
     wrist, else the normal vector), name (for reach), prior_weight (the
-    weight of the learned elbow or knee direction, 0: none). box: the swivel cost's
+    weight of the learned elbow or knee direction, 0: none), soft (its soft
+    reach, metres). box: the swivel cost's
     moving-mean width in frames."""
     P = kin.P
     A = [l["a"] for l in limbs]
@@ -854,6 +857,7 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach, box=1):
     base = np.stack([P[:, a] for a in A])                          # (n, F, 3)
     target = np.stack([l["target"] for l in limbs])
     L1 = np.linalg.norm(gpos_T[B] - gpos_T[A], axis=-1)[:, None]   # (n, 1)
+    soft = np.array([[l["soft"]] for l in limbs])                   # (n, 1)
     L2 = np.linalg.norm(gpos_T[C] - gpos_T[B], axis=-1)[:, None]
     dir1_T = _unit(gpos_T[B] - gpos_T[A])                          # (n, 3)
     dir2_T = _unit(gpos_T[C] - gpos_T[B])
@@ -878,7 +882,7 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, soft, reach, box=1):
                                    dir2_T[sw], hinge_T[sw], side)
             prior = SP.predict(SP.load("arm"), phi, D_c, side) * wp[:, None, None]
         bend_n[sw] = _swivel_by_wrist(base[sw], target[sw], L1[sw], L2[sw], D_end[sw], dir1_T[sw], dir2_T[sw],
-                                      hinge_T[sw], soft, box=box, prior=prior)
+                                      hinge_T[sw], soft[sw], box=box, prior=prior)
     w = np.clip(Q.norm(bend_n) / 0.4, 0.0, 1.0)[..., None]
     pole = Q.rotate(np.stack([l["D_body"] for l in limbs]),
                     np.array([POLE[k] for k in kinds])[:, None])

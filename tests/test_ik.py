@@ -106,6 +106,16 @@ def test_soft_reach_is_continuous_and_bounded():
     assert np.abs(np.diff(s, 2)).max() < 1e-3
 
 
+def test_soft_reach_per_limb_is_each_limbs_own():
+    """Stacked limbs with their own soft zones (arms 8 mm, legs 4 mm, one hard):
+    each row is what it would be alone."""
+    d = np.tile(np.linspace(0.5, 1.2, 71), (3, 1))
+    soft = np.array([[0.008], [0.004], [0.0]])
+    got = ik.soft_reach(d, 1.0, soft)
+    for i, sz in enumerate(soft[:, 0]):
+        assert np.allclose(got[i], ik.soft_reach(d[i], 1.0, float(sz)), rtol=0, atol=1e-9)
+
+
 def test_swivel_averaged_along_time_holds_through_the_reference_singularity():
     """A bent arm sweeping through +Z (where the swivel's reference direction
     u x Z spins half a turn in a few frames) with the elbow down and a
