@@ -15,12 +15,14 @@ IK (docs/solve.md):
     chest sensor, weighted by their height along the chain, then swing so
     the chest joint reaches the chest sensor's joint target; neck joints
     likewise between chest and head;
-  * arms and legs: analytic two-bone IK; the elbow's swivel puts the
-    forearm closest to the hand's long axis (a neutral wrist, invariant to
-    pronation), the knee's swivel puts the leg's hinge axis on the foot's
-    lateral axis (invariant to ankle flexion); each is blended with a
-    body-relative pole where ill-conditioned; soft reach near full
-    extension; elbows and knees are hinges that never hyperextend;
+  * arms and legs: analytic two-bone IK; the elbow's swivel makes the
+    wrist the most probable (its human ranges) together with where people
+    hold their elbows for such a hand (a prior learned from real motion,
+    swivel_prior.py); the knee's swivel puts the leg's hinge axis between
+    the foot's lateral axis and the pelvis's, plus the learned knee
+    direction; each is blended with a body-relative pole where
+    ill-conditioned; soft reach near full extension (arms 8 mm, legs 4);
+    elbows and knees are hinges that never hyperextend;
   * a share of the hand's twist goes to the forearm (pronation);
   * clavicles lift towards the hand when it goes above the shoulder or
     across the body;
