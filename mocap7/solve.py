@@ -1048,27 +1048,50 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
     for two_bone."""
     axis = target - base
     d = Q.norm(axis)
-    u = axis / np.maximum(d, 1e-12)[..., None]
-    a = Q.cross(u, np.array([0.0, 0.0, 1.0]))
-    a = np.where(Q.norm(a)[..., None] < 1e-6, Q.cross(u, np.array([1.0, 0.0, 0.0])), a)
+    u = Q.unscale(axis, np.maximum(d, 1e-12))
+    # the reference a = u x Z = (u_y, -u_x, 0), or u x X = (0, u_z, -u_y) for an arm along Z
+    a = np.zeros_like(u)
+    a[..., 0] = u[..., 1]
+    np.negative(u[..., 0], out=a[..., 1])
+    along = Q.norm(a) < 1e-6
+    if np.any(along):
+        a[along] = Q.cross(u[along], np.array([1.0, 0.0, 0.0]))
     a = _unit(a)
     b = Q.cross(u, a)
     # the limb bent towards a (phi = 0): the lower bone runs (de - L1 cos_a) u - L1 sin_a a
     de, cos_a, sin_a, _ = ik.reach_geometry(d, L1, L2, soft, np.radians(25))
-    lower = (de - L1 * cos_a)[..., None] * u - (L1 * sin_a)[..., None] * a
-    D2_0 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], lower / L2[..., None], Q.cross(a, u), True)
+    lower = Q.scale(u, de - L1 * cos_a)
+    lower -= Q.scale(a, L1 * sin_a)
+    lower /= L2[..., None]
+    # (a x u is -b exactly: the same two products, subtracted the other way)
+    D2_0 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], lower, -b, True)
     W0 = Q.inv_mul(D2_0, D_end)
-    up = Q.rotate(Q.conj(D2_0), u)
-    P = Q.mul(np.concatenate([np.zeros(up.shape[:-1] + (1,)), up], axis=-1), W0)
+    up = Q.inv_rotate(D2_0, u)
+    # P = (0, up) * W0, of which only the vector part is used: the product's terms
+    # without the zero scalar's (the same sums, in the same order)
+    v0 = W0[..., 1:]
+    v1 = np.empty_like(up)
+    tmp = np.empty(up.shape[:-1])
+    w0 = W0[..., 0]
+    for i, (j, k) in enumerate(((1, 2), (2, 0), (0, 1))):    # (up w0 + up x v0)_i, as _MUL_TERMS adds it
+        np.multiply(up[..., i], w0, out=v1[..., i])
+        np.multiply(up[..., j], v0[..., k], out=tmp)
+        v1[..., i] += tmp
+        np.multiply(up[..., k], v0[..., j], out=tmp)
+        v1[..., i] -= tmp
     axes = np.stack([dir2_T, hinge_T, _unit(np.cross(dir2_T, hinge_T))], axis=-2)   # (n, 3, 3), rows
     inv_sig2 = 1.0 / np.radians(np.array(WRIST_SIGMA_DEG)) ** 2
-    v0, v1 = W0[..., 1:], P[..., 1:]
     A0, A1 = v0 @ np.swapaxes(axes, -1, -2), v1 @ np.swapaxes(axes, -1, -2)
     qa, qb, qg = (A0 * A0) @ inv_sig2, (A0 * A1) @ inv_sig2, (A1 * A1) @ inv_sig2
     na, nb, ng = Q.dot(v0, v0), Q.dot(v0, v1), Q.dot(v1, v1)
     # c^2 = (1 + cos phi)/2, s^2 = (1 - cos phi)/2, 2cs = -sin phi
-    coef = np.stack([0.5 * (qa + qg), 0.5 * (qa - qg), -qb,           # the weighted squared rotation vector
-                     0.5 * (na + ng), 0.5 * (na - ng), -nb])          # |v|^2 = sin^2(angle/2)
+    coef = np.empty((6,) + u.shape[:-1])
+    for i, (x, y, op) in enumerate(((qa, qg, np.add), (qa, qg, np.subtract), (na, ng, np.add),
+                                    (na, ng, np.subtract))):
+        op(x, y, out=coef[(0, 1, 3, 4)[i]])
+    coef[(0, 1, 3, 4), ] *= 0.5                     # the weighted squared rotation vector, |v|^2 = sin^2(angle/2)
+    np.negative(qb, out=coef[2])
+    np.negative(nb, out=coef[5])
     shift = np.zeros(u.shape[:-1])
     if box > 1 and u.shape[-2] > 1:
         # the reference's turn about u from frame to frame: the previous reference projected
@@ -1078,41 +1101,76 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
         turn = np.arctan2(-Q.dot(ap, b[..., 1:, :]), Q.dot(ap, a[..., 1:, :]))
         shift[..., 1:] = np.cumsum(turn, axis=-1)
         cs_, sn_ = np.cos(shift), np.sin(shift)
+        t1, t2 = np.empty_like(shift), np.empty_like(shift)
 
-        def turned(cf, sign):
-            """B cos(phi) + C sin(phi) as a function of phi + sign * shift (both pairs)."""
-            cf = cf.copy()
+        def turn_(cf, sign):
+            """B cos(phi) + C sin(phi) as a function of phi + sign * shift (both pairs), in
+            place: B cs - sign C sn and sign B sn + C cs (the same products and sums)."""
             for i in (1, 4):
-                B, Cc = cf[i].copy(), cf[i + 1].copy()
-                cf[i], cf[i + 1] = B * cs_ - sign * Cc * sn_, sign * B * sn_ + Cc * cs_
-            return cf
+                B, Cc = cf[i], cf[i + 1]
+                np.multiply(B, cs_, out=t1)
+                np.multiply(Cc, sn_, out=t2)
+                np.multiply(B, sn_, out=B)
+                np.multiply(Cc, cs_, out=Cc)
+                (np.add if sign > 0 else np.subtract)(Cc, B, out=Cc)
+                (np.subtract if sign > 0 else np.add)(t1, t2, out=B)
 
         # averaged as functions of psi = phi + shift, then back in each frame's own phi
         # (only differences of shift matter)
-        ct = turned(coef, 1.0)
+        turn_(coef, 1.0)
         for _ in range(3):
-            ct = _moving_mean_frames(ct, box)
-        coef = turned(ct, -1.0)
+            coef = _moving_mean_frames(coef, box)
+        turn_(coef, -1.0)
     psis = np.linspace(0, 2 * np.pi, K, endpoint=False)    # candidates in the frame's own phi
     ex = (slice(None),) + (None,) * shift.ndim
     cph, sph = np.cos(psis)[ex], np.sin(psis)[ex]
-    quad = coef[0] + coef[1] * cph + coef[2] * sph                      # (K, n, F)
+    # each candidate's cost, (K, n, F), with two scratch arrays (the same arithmetic as
+    # written out: quad = c0 + c1 cos + c2 sin, k = 2 arcsin(sv) / sv, cost = k^2 quad)
+    shp = (K,) + shift.shape
+    quad, tmp = np.empty(shp), np.empty(shp)
+    np.multiply(coef[1], cph, out=quad)
+    quad += coef[0]
+    np.multiply(coef[2], sph, out=tmp)
+    quad += tmp
     # the log map from the vector part: angle = 2 arcsin(|v|) (the sign of w does not matter here)
-    sv = np.sqrt(np.clip(coef[3] + coef[4] * cph + coef[5] * sph, 0.0, 1.0))
-    k_ = np.where(sv > 1e-9, 2.0 * np.arcsin(sv) / np.maximum(sv, 1e-9), 2.0)
-    costs = k_ * k_ * quad
+    sv = np.multiply(coef[4], cph)
+    sv += coef[3]
+    np.multiply(coef[5], sph, out=tmp)
+    sv += tmp
+    np.clip(sv, 0.0, 1.0, out=sv)
+    np.sqrt(sv, out=sv)
+    costs = np.arcsin(sv)
+    costs *= 2.0
+    tiny = sv <= 1e-9
+    np.maximum(sv, 1e-9, out=sv)
+    costs /= sv
+    costs[tiny] = 2.0
+    costs *= costs
+    costs *= quad
     if prior is not None:
         # a von Mises prior on the bend direction: -2 log p = -2 prior . direction (+ const)
         pa_, pb_ = Q.dot(prior, a), Q.dot(prior, b)
-        costs = costs - 2.0 * (cph * pa_ + sph * pb_)
-    k = np.argmin(costs, axis=0)[None]
-    c0 = np.take_along_axis(costs, k, 0)[0]
+        np.multiply(cph, pa_, out=quad)
+        np.multiply(sph, pb_, out=tmp)
+        quad += tmp
+        quad *= 2.0
+        costs -= quad
+    # the first least cost (np.argmin over K), a candidate at a time: (n, F) compares
+    # in the cache instead of a reduction along the strided first axis (a transposed copy)
+    k = np.zeros((1,) + shift.shape, dtype=np.intp)
+    c0 = costs[0].copy()
+    for j in range(1, K):
+        better = np.less(costs[j], c0)
+        np.copyto(c0, costs[j], where=better)
+        k[0][better] = j
     cm = np.take_along_axis(costs, (k - 1) % K, 0)[0]
     cp = np.take_along_axis(costs, (k + 1) % K, 0)[0]
     den = cm - 2 * c0 + cp
     off = np.where(den > 1e-12, 0.5 * (cm - cp) / np.where(den > 1e-12, den, 1.0), 0.0)
     ph = psis[k[0]] + np.clip(off, -0.5, 0.5) * (2 * np.pi / K)
-    return np.cos(ph)[..., None] * a + np.sin(ph)[..., None] * b
+    out = Q.scale(a, np.cos(ph))
+    out += Q.scale(b, np.sin(ph))
+    return out
 
 
 FOOT_DRIFT_S = 1.0   # a contact longer than this follows the ankle's moving mean over it (a standing foot shifts)
