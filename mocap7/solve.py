@@ -878,9 +878,10 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
             # the arms' bodies are the chest (one D for all)
             side = np.array([1.0 if limbs[i]["name"].startswith("left") else -1.0 for i in sw])
             D_c = limbs[sw[0]]["D_body"]
+            R_c = SP.body_matrix(D_c)                  # one conversion for both arms, both steps
             phi = SP.limb_features(D_c, base[sw], target[sw], D_end[sw], (L1[sw] + L2[sw])[:, 0],
-                                   dir2_T[sw], hinge_T[sw], side)
-            prior = SP.predict(SP.load("arm"), phi, D_c, side) * wp[:, None, None]
+                                   dir2_T[sw], hinge_T[sw], side, R_body=R_c)
+            prior = SP.predict(SP.load("arm"), phi, D_c, side, R_body=R_c) * wp[:, None, None]
         bend_n[sw] = _swivel_by_wrist(base[sw], target[sw], L1[sw], L2[sw], D_end[sw], dir1_T[sw], dir2_T[sw],
                                       hinge_T[sw], soft[sw], box=box, prior=prior)
     w = np.clip(Q.norm(bend_n) / 0.4, 0.0, 1.0)[..., None]
@@ -895,10 +896,11 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
         side = np.array([1.0 if limbs[i]["name"].startswith("left") else -1.0 for i in legs])
         wl = np.array([limbs[i]["prior_weight"] for i in legs], dtype=float)
         D_h = limbs[legs[0]]["D_body"]
+        R_h = SP.body_matrix(D_h)
         phi = SP.limb_features(D_h, base[legs], target[legs], D_end[legs], (L1[legs] + L2[legs])[:, 0],
-                               dir2_T[legs], hinge_T[legs], side)
+                               dir2_T[legs], hinge_T[legs], side, R_body=R_h)
         b_l = bend[legs] - Q.dot(bend[legs], u[legs])[..., None] * u[legs]
-        bend[legs] = _unit(b_l) + SP.predict(SP.load("leg"), phi, D_h, side) * wl[:, None, None]
+        bend[legs] = _unit(b_l) + SP.predict(SP.load("leg"), phi, D_h, side, R_body=R_h) * wl[:, None, None]
     mid, end, psi, ratio, normal = ik.two_bone(base, target, L1, L2, bend, soft=soft, min_angle=np.radians(25))
     unreach = np.mean(ratio > 1.0, axis=-1)
     for i, l in enumerate(limbs):

@@ -58,12 +58,17 @@ def features(h: np.ndarray, f: np.ndarray, n: np.ndarray) -> np.ndarray:
     1, h, the monomials of degree 2 and 3, f, n, then f and n times each h_i.
     (Made feature by feature, each a contiguous row of a (44, N) array,
     returned as its transposed view.)"""
-    N = h.shape[0]
-    out = np.empty((N_FEATURES, N))
-    out[0] = 1.0
+    out = np.empty((N_FEATURES, h.shape[0]))
     out[1:4] = h.T
     out[20:23] = f.T
     out[23:26] = n.T
+    return _products(out).T
+
+
+def _products(out: np.ndarray) -> np.ndarray:
+    """The feature-major phi (44, N) whose rows h (1:4), f, n (20:26) are
+    filled: the constant and the products, in place (also returned)."""
+    out[0] = 1.0
     x = out[1:4]
     for r, (i, j) in enumerate(_DEG2.T):
         np.multiply(x[i], x[j], out=out[4 + r])
@@ -72,7 +77,7 @@ def features(h: np.ndarray, f: np.ndarray, n: np.ndarray) -> np.ndarray:
     for a in range(6):
         for i in range(3):
             np.multiply(out[20 + a], x[i], out=out[26 + 3 * a + i])
-    return out.T
+    return out
 
 
 def _mirror(side) -> np.ndarray:
@@ -81,7 +86,53 @@ def _mirror(side) -> np.ndarray:
     return np.where(side[..., None] > 0, 1.0, MIRROR)
 
 
-def limb_features(D_body, base, end, D_end, reach, dir2_T, hinge_T, side) -> np.ndarray:
+def body_matrix(D_body: np.ndarray) -> np.ndarray:
+    """The rotation matrices of D_body (F, 4), component-major (3, 3, F):
+    R[i, j] is the row of m[:, i, j] over the frames, contiguous (the form
+    limb_features and predict take as R_body: one conversion per body,
+    shared by its limbs). The entries are quat.to_matrix's expressions."""
+    w, x, y, z = (np.ascontiguousarray(D_body[:, i]) for i in range(4))
+    R = np.empty((3, 3, len(w)))
+    for (i, j), (p, q, r, s, sg) in (((0, 1), (x, y, w, z, -1)), ((0, 2), (x, z, w, y, 1)),
+                                     ((1, 0), (x, y, w, z, 1)), ((1, 2), (y, z, w, x, -1)),
+                                     ((2, 0), (x, z, w, y, -1)), ((2, 1), (y, z, w, x, 1))):
+        # 2 (p q -+ r s)
+        e = R[i, j]
+        np.multiply(p, q, out=e)
+        (np.add if sg > 0 else np.subtract)(e, r * s, out=e)
+        e *= 2.0
+    for i, (p, q) in enumerate(((y, z), (x, z), (x, y))):
+        # 1 - 2 (p p + q q)
+        e = R[i, i]
+        np.multiply(p, p, out=e)
+        e += q * q
+        e *= -2.0
+        e += 1.0
+    return R
+
+
+def _times(R, v, out, transposed=False):
+    """out[i] = (R v)_i (or (R^T v)_i) for R (3, 3, F) component-major, v
+    three components (F,) each (rows or strided columns), into out (3, F),
+    a component at a time."""
+    tmp = np.empty(out.shape[1:])
+    for i in range(3):
+        for j in range(3):
+            r = R[j, i] if transposed else R[i, j]
+            if j == 0:
+                np.multiply(r, v[0], out=out[i])
+            else:
+                np.multiply(r, v[j], out=tmp)
+                out[i] += tmp
+    return out
+
+
+def _columns(v):
+    """The three components of vectors v (F, 3), as (strided) views."""
+    return v[:, 0], v[:, 1], v[:, 2]
+
+
+def limb_features(D_body, base, end, D_end, reach, dir2_T, hinge_T, side, R_body=None) -> np.ndarray:
     """phi (N, 44) of one limb (N = F frames) or of n limbs stacked on a
     leading axis (N = n F, limb by limb; then reach, side (n,) and dir2_T,
     hinge_T (n, 3)). D_body (F, 4) (the chest for arms, the pelvis for legs),
@@ -89,38 +140,59 @@ def limb_features(D_body, base, end, D_end, reach, dir2_T, hinge_T, side) -> np.
     metres (shoulder and wrist, hip and ankle); reach: upper + lower bone
     length; dir2_T, hinge_T: the lower bone's direction and the middle
     joint's hinge axis in the T-pose; side +1 for a left limb, -1 for a
-    right one (mirrored). (phi is the transposed view of a feature-major
-    array: phi.T is contiguous.)"""
-    side = np.asarray(side, dtype=float)
-    reach = np.asarray(reach, dtype=float)
-    one = side.ndim == 0
-    ex = (None,) if one else (slice(None), None)          # per limb -> per frame
-    Dci = Q.conj(D_body)
-    h = Q.rotate(Dci, end - base)
-    D = Q.mul(Dci, D_end)
-    f = Q.rotate(D, np.asarray(dir2_T, dtype=float)[ex])
-    n = Q.rotate(D, np.asarray(hinge_T, dtype=float)[ex])
-    # mirror the right limbs (x of positions and directions; an axis also flips as a whole)
-    # and scale the place by the reach, in place (a limb, a component at a time)
-    for i, sd in enumerate(side.reshape(-1)):
-        hi, fi, ni = (h, f, n) if one else (h[i], f[i], n[i])
-        hi *= 1.0 / float(reach.reshape(-1)[i])
-        if sd < 0:
-            hi[:, 0] *= -1.0
-            fi[:, 0] *= -1.0
-            ni[:, 1:] *= -1.0
-    return features(h.reshape(-1, 3), f.reshape(-1, 3), n.reshape(-1, 3))
+    right one (mirrored); R_body: body_matrix(D_body) if made already.
+    (phi is the transposed view of a feature-major array: phi.T is
+    contiguous.)
+
+    In the body frame: h = R^T (end - base), f = R^T (D_end dir2_T), n = R^T
+    (D_end hinge_T) with R D_body's matrix, each written straight into its
+    rows of phi.T, limb by limb."""
+    R = body_matrix(D_body) if R_body is None else R_body
+    side = np.asarray(side, dtype=float).reshape(-1)
+    reach = np.asarray(reach, dtype=float).reshape(-1)
+    nl = len(side)
+    d2 = np.asarray(dir2_T, dtype=float).reshape(nl, 3)
+    hg = np.asarray(hinge_T, dtype=float).reshape(nl, 3)
+    base, end, D_end = (np.asarray(x).reshape((nl,) + np.shape(x)[-2:]) for x in (base, end, D_end))
+    F = R.shape[-1]
+    out = np.empty((N_FEATURES, nl * F))
+    for i in range(nl):
+        c = slice(i * F, (i + 1) * F)
+        h, f, n = out[1:4, c], out[20:23, c], out[23:26, c]
+        _times(R, _columns(end[i] - base[i]), h, transposed=True)
+        _times(R, _columns(Q.rotate(D_end[i], d2[i])), f, transposed=True)
+        _times(R, _columns(Q.rotate(D_end[i], hg[i])), n, transposed=True)
+        # mirror a right limb (x of positions and directions; an axis also flips as a whole)
+        # and scale the place by the reach, in place
+        h *= 1.0 / float(reach[i])
+        if side[i] < 0:
+            h[0] *= -1.0
+            f[0] *= -1.0
+            n[1:] *= -1.0
+    return _products(out).T
 
 
-def predict(W: np.ndarray, phi: np.ndarray, D_body: np.ndarray, side) -> np.ndarray:
+def predict(W: np.ndarray, phi: np.ndarray, D_body: np.ndarray, side, R_body=None) -> np.ndarray:
     """The middle joint's direction ([n,] F, 3) in the world (length at most
-    1) from the features of limb_features (the same limbs)."""
-    m = _mirror(side)
-    ex = (slice(None),) * (m.ndim - 1) + (None,)
-    t = (W.T @ phi.T).T.reshape(m.shape[:-1] + D_body.shape[:-1] + (3,))   # one matrix product, feature-major
-    t = Q.rotate(D_body, t * m[ex])
-    ln = np.sqrt(Q.dot(t, t))
-    return Q.unscale(t, np.maximum(ln, 1.0))
+    1) from the features of limb_features (the same limbs); R_body:
+    body_matrix(D_body) if made already."""
+    R = body_matrix(D_body) if R_body is None else R_body
+    side = np.asarray(side, dtype=float)
+    sides = side.reshape(-1)
+    F = R.shape[-1]
+    t = W.T @ phi.T                                   # (3, n F): one matrix product, feature-major
+    out = np.empty((len(sides), F, 3))
+    w = np.empty((3, F))
+    for i, sd in enumerate(sides):
+        ti = t[:, i * F:(i + 1) * F]
+        if sd < 0:
+            ti[0] *= -1.0                             # the right limb's mirror
+        _times(R, ti, w)                              # into the world
+        ln = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+        np.maximum(ln, 1.0, out=ln)
+        for k in range(3):
+            np.divide(w[k], ln, out=out[i, :, k])
+    return out[0] if side.ndim == 0 else out
 
 
 def fit(phi: np.ndarray, target: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
