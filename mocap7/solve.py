@@ -780,7 +780,7 @@ def _bend_chain(sk, top, bottom, D_top, D_bottom, grot_T, gpos_T, kin, target, i
                   for i, j in enumerate(chain)])
     # slerp(D_top, D_bottom, w) for all joints at once: D_top exp(w log(D_top^-1 D_bottom))
     rv = Q.to_rotvec(Q.inv_mul(D_top, D_bottom))
-    D = Q.mul(D_top, Q.from_rotvec(w[:, None, None] * rv))
+    D = Q.mul(D_top, _scaled_rotvecs(rv, w))
     g = Q.mul(D, grot_T[chain][:, None])                   # the chain's globals (m, F, 4)
     if target is not None and len(chain) >= 2:
         # swing: rotate the joints above `bottom` about the first chain joint so bottom hits
@@ -790,13 +790,40 @@ def _bend_chain(sk, top, bottom, D_top, D_bottom, grot_T, gpos_T, kin, target, i
         p_first = P[:, first]
         cur = np.sum(Q.rotate(g[:-1], kin.off_m[chain[1:]][:, None]), axis=0)
         want = target - p_first
-        rv = Q.to_rotvec(Q.between(cur, want))
-        ang = Q.norm(rv)
+        S = Q.between(cur, want)
+        ang = Q.angle(S)
         lim = np.radians(25.0)
-        S = Q.from_rotvec(rv * np.where(ang > lim, lim / np.maximum(ang, 1e-9), 1.0)[:, None])
+        over = ang > lim
+        if np.any(over):
+            # the swing limited to lim about the same axis (within the limit it is the
+            # shortest rotation itself: no round trip through the rotation vector)
+            rv = Q.to_rotvec(S[over])
+            S[over] = Q.from_rotvec(rv * (lim / np.maximum(ang[over], 1e-9))[:, None])
         irep[f"{name}_reach_swing_deg_mean"] = round(float(np.degrees(ang).mean()), 3)
         g[:-1] = Q.mul(S, g[:-1])
     kin.set_chain(chain, g)
+
+
+def _scaled_rotvecs(rv: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """quat.from_rotvec(w[:, None, None] * rv) (m, F, 4) for rotation vectors
+    rv (F, 3) and scales w (m,): rv's length taken once, each scale's
+    rotation made from (F,) rows (cos and sin of the half angles, the
+    vector part rv times w sin(h) / (w |rv|))."""
+    ang = Q.norm(rv)
+    out = np.empty(w.shape + rv.shape[:-1] + (4,))
+    for i, wi in enumerate(w.tolist()):
+        a = ang * wi
+        h = 0.5 * a
+        np.cos(h, out=out[i, :, 0])
+        small = a <= 1e-12
+        with np.errstate(invalid="ignore", divide="ignore"):
+            k = np.sin(h) / a
+        if np.any(small):
+            k[small] = 0.5 - a[small] * a[small] / 48.0
+        k *= wi
+        for c in range(3):
+            np.multiply(rv[:, c], k, out=out[i, :, c + 1])
+    return out
 
 
 def _about_axis(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
