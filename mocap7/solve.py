@@ -440,13 +440,19 @@ def _bones(cal, wpos, wquat, sites, positions=None):
     joint position = sensor - g mount offset. Returns {site: (g (F, 4), p (F, 3))};
     positions: the sites whose p is wanted (None: all; the others' p is None)."""
     all_sites = list(cal.sites)
-    ks = [all_sites.index(x) for x in sites]
-    g = Q.mul(np.swapaxes(wquat[:, ks], 0, 1), Q.conj(np.asarray(cal.mount_rot, dtype=float)[ks])[:, None])
-    pi = [i for i, x in enumerate(sites) if positions is None or x in positions]
-    kp = [ks[i] for i in pi]
-    p = np.swapaxes(wpos[:, kp], 0, 1) - Q.rotate(g[pi], np.asarray(cal.mount_off, dtype=float)[kp][:, None])
-    ps = dict(zip(pi, p))
-    return {x: (g[i], ps.get(i)) for i, x in enumerate(sites)}
+    mount_inv = Q.conj(np.asarray(cal.mount_rot, dtype=float))
+    mount_off = np.asarray(cal.mount_off, dtype=float)
+    out = {}
+    for x in sites:
+        # a site at a time from its (strided) column: no gathered copy of the sensors
+        k = all_sites.index(x)
+        g = Q.mul(wquat[:, k], mount_inv[k])
+        p = None
+        if positions is None or x in positions:
+            p = Q.rotate(g, mount_off[k])
+            np.subtract(wpos[:, k], p, out=p)
+        out[x] = (g, p)
+    return out
 
 
 def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep, threads=1) -> dict:
