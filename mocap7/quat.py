@@ -321,16 +321,19 @@ def from_frame(x: np.ndarray, y: np.ndarray, orthonormal: bool = False) -> np.nd
     m01, m11, m21 = y[..., 0], y[..., 1], y[..., 2]
     m02, m12, m22 = z[..., 0], z[..., 1], z[..., 2]
     q = np.empty(x.shape[:-1] + (4,))
-    q[..., 0] = 1.0 + m00 + m11 + m22
-    q[..., 1] = 1.0 + m00 - m11 - m22
-    q[..., 2] = 1.0 - m00 + m11 - m22
-    q[..., 3] = 1.0 - m00 - m11 + m22
+    # 1 +- m00 +- m11 +- m22 (summed left to right) straight into the components
+    for i, (s0, s1, s2) in enumerate(((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))):
+        qi = q[..., i]
+        (np.add(m00, 1.0, out=qi) if s0 > 0 else np.subtract(1.0, m00, out=qi))
+        (np.add if s1 > 0 else np.subtract)(qi, m11, out=qi)
+        (np.add if s2 > 0 else np.subtract)(qi, m22, out=qi)
     np.maximum(q, 0.0, out=q)
     np.sqrt(q, out=q)
     q *= 0.5
-    q[..., 1] = np.copysign(q[..., 1], m21 - m12)
-    q[..., 2] = np.copysign(q[..., 2], m02 - m20)
-    q[..., 3] = np.copysign(q[..., 3], m10 - m01)
+    d = np.empty(q.shape[:-1])
+    for i, (a, b) in enumerate(((m21, m12), (m02, m20), (m10, m01))):
+        np.subtract(a, b, out=d)
+        np.copysign(q[..., i + 1], d, out=q[..., i + 1])
     return q
 
 

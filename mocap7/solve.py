@@ -917,11 +917,15 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
             prior = SP.predict(SP.load("arm"), phi, D_c, side, R_body=R_c) * wp[:, None, None]
         bend_n[sw] = _swivel_by_wrist(base[sw], target[sw], L1[sw], L2[sw], D_end[sw], dir1_T[sw], dir2_T[sw],
                                       hinge_T[sw], soft[sw], box=box, prior=prior)
-    w = np.clip(Q.norm(bend_n) / 0.4, 0.0, 1.0)[..., None]
+    # (vectors times a number each with quat.scale, a component at a time; bend_n's length
+    # once for the weight and the unit)
+    ln = Q.norm(bend_n)
+    w = np.clip(ln / 0.4, 0.0, 1.0)
     pole = Q.rotate(np.stack([l["D_body"] for l in limbs]),
                     np.array([POLE[k] for k in kinds])[:, None])
-    pole = pole - Q.dot(pole, u)[..., None] * u
-    bend = w * _unit(bend_n) + (1 - w) * _unit(pole)
+    pole -= Q.scale(u, Q.dot(pole, u))
+    bend = Q.scale(Q.unscale(bend_n, np.maximum(ln, 1e-12)), w)
+    bend += Q.scale(_unit(pole), 1 - w)
     legs = [i for i, l in enumerate(limbs) if l["kind"] == "leg" and l["prior_weight"]]
     if legs:
         # where people hold their knees with the foot so (swivel_prior.py), added with its
@@ -932,7 +936,8 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
         R_h = SP.body_matrix(D_h)
         phi = SP.limb_features(D_h, base[legs], target[legs], D_end[legs], (L1[legs] + L2[legs])[:, 0],
                                dir2_T[legs], hinge_T[legs], side, R_body=R_h)
-        b_l = bend[legs] - Q.dot(bend[legs], u[legs])[..., None] * u[legs]
+        b_l = bend[legs]
+        b_l -= Q.scale(u[legs], Q.dot(b_l, u[legs]))
         bend[legs] = _unit(b_l) + SP.predict(SP.load("leg"), phi, D_h, side, R_body=R_h) * wl[:, None, None]
     mid, end, psi, ratio, normal = ik.two_bone(base, target, L1, L2, bend, soft=soft, min_angle=np.radians(25))
     unreach = np.mean(ratio > 1.0, axis=-1)
@@ -952,7 +957,9 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
         t, w0 = Q.dot(W[..., 1:], ax), W[..., 0]
         half = np.where(np.hypot(t, w0) > 1e-9, np.arctan2(t * np.sign(w0 + 1e-300), np.abs(w0)), 0.0)
         half = half * np.array([limbs[i]["twist_share"] for i in tw])[:, None]
-        twist = np.concatenate([np.cos(half)[..., None], np.sin(half)[..., None] * ax], axis=-1)
+        twist = np.empty(half.shape + (4,))
+        np.cos(half, out=twist[..., 0])
+        twist[..., 1:] = Q.scale(ax, np.sin(half))
         D2[tw] = Q.mul(D2[tw], twist)
     # the globals: the base, joints between base and middle (twist bones) follow it, the middle, then the end
     kin.set_globals(A, Q.mul(D1, grot_T[A][:, None]))
