@@ -337,7 +337,7 @@ def _limb_axes(character, side, limb, gpos_T):
     bend_motion = np.array([0.0, 0.0, 1.0]) if limb == "arm" else np.array([0.0, 0.0, -1.0])
     d1 = _unit(gpos_T[b] - gpos_T[a])
     d2 = _unit(gpos_T[c] - gpos_T[b])
-    return d1, d2, _unit(np.cross(d1, bend_motion))
+    return d1, d2, _unit(Q.cross(d1, bend_motion))
 
 
 def _sole_points(character, side, grot_T) -> list:
@@ -894,7 +894,7 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
     L2 = np.linalg.norm(gpos_T[C] - gpos_T[B], axis=-1)[:, None]
     dir1_T = _unit(gpos_T[B] - gpos_T[A])                          # (n, 3)
     dir2_T = _unit(gpos_T[C] - gpos_T[B])
-    hinge_T = _unit(np.cross(dir1_T, np.array([BEND_MOTION[k] for k in kinds])))
+    hinge_T = _unit(Q.cross(dir1_T, np.array([BEND_MOTION[k] for k in kinds])))
     D_end = Q.mul(np.stack([l["g_end"] for l in limbs]), Q.conj(grot_T[C])[:, None])
     u = _unit(target - base)
     # the limb bends in the plane whose normal is the end sensor's hinge axis (made in _sensor_targets)
@@ -1121,7 +1121,7 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
         v1[..., i] += tmp
         np.multiply(up[..., k], v0[..., j], out=tmp)
         v1[..., i] -= tmp
-    axes = np.stack([dir2_T, hinge_T, _unit(np.cross(dir2_T, hinge_T))], axis=-2)   # (n, 3, 3), rows
+    axes = np.stack([dir2_T, hinge_T, _unit(Q.cross(dir2_T, hinge_T))], axis=-2)   # (n, 3, 3), rows
     inv_sig2 = 1.0 / np.radians(np.array(WRIST_SIGMA_DEG)) ** 2
     A0, A1 = v0 @ np.swapaxes(axes, -1, -2), v1 @ np.swapaxes(axes, -1, -2)
     qa, qb, qg = (A0 * A0) @ inv_sig2, (A0 * A1) @ inv_sig2, (A1 * A1) @ inv_sig2
@@ -1199,17 +1199,21 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
         costs -= quad
     # the first least cost (np.argmin over K), a candidate at a time: (n, F) compares
     # in the cache instead of a reduction along the strided first axis (a transposed copy)
-    k = np.zeros((1,) + shift.shape, dtype=np.intp)
+    k = np.zeros(shift.shape, dtype=np.intp)
     c0 = costs[0].copy()
     for j in range(1, K):
         better = np.less(costs[j], c0)
         np.copyto(c0, costs[j], where=better)
-        k[0][better] = j
-    cm = np.take_along_axis(costs, (k - 1) % K, 0)[0]
-    cp = np.take_along_axis(costs, (k + 1) % K, 0)[0]
+        k[better] = j
+    # the neighbours' costs by flat index (candidate k of cell i is at k M + i)
+    M = c0.size
+    cell = np.arange(M).reshape(shift.shape)
+    flat = costs.reshape(-1)
+    cm = flat.take(np.where(k == 0, K - 1, k - 1) * M + cell)
+    cp = flat.take(np.where(k == K - 1, 0, k + 1) * M + cell)
     den = cm - 2 * c0 + cp
     off = np.where(den > 1e-12, 0.5 * (cm - cp) / np.where(den > 1e-12, den, 1.0), 0.0)
-    ph = psis[k[0]] + np.clip(off, -0.5, 0.5) * (2 * np.pi / K)
+    ph = psis[k] + np.clip(off, -0.5, 0.5) * (2 * np.pi / K)
     out = Q.scale(a, np.cos(ph))
     out += Q.scale(b, np.sin(ph))
     return out
