@@ -48,11 +48,39 @@ def two_bone(base: np.ndarray, target: np.ndarray, L1, L2,
     angle allowed (radians; the limb cannot fold tighter). Returns (mid
     (..., F, 3), end (..., F, 3), interior angle psi (..., F), reach ratio
     L3/(L1+L2) before clamping (..., F), the limb plane's normal (..., F, 3))."""
+    L1 = np.asarray(L1, dtype=float)
+    d, u, de, cos_a, sin_a, psi, b = _triangle(base, target, L1, L2, bend_dir, soft, min_angle, True)
+    mid = Q.scale(Q.scale(u, cos_a) + Q.scale(b, sin_a), L1)
+    mid += base
+    end = base + Q.scale(u, de)
+    return mid, end, psi, d / (L1 + L2), Q.cross(b, u)
+
+
+def two_bone_directions(base: np.ndarray, target: np.ndarray, L1, L2,
+                        bend_dir: np.ndarray, soft: float = 0.0, min_angle: float = 0.0):
+    """two_bone's solution as what a limb's rotations are made of: the unit
+    directions of the upper bone (mid - base) / L1 and of the lower bone
+    (end - mid) / L2, the reach ratio and the plane's normal (the same
+    triangle, without the joints' positions or the interior angle)."""
+    L1 = np.asarray(L1, dtype=float)
+    d, u, de, cos_a, sin_a, _, b = _triangle(base, target, L1, L2, bend_dir, soft, min_angle, False)
+    upper = Q.scale(u, cos_a)
+    upper += Q.scale(b, sin_a)
+    # end - mid = de u - L1 upper
+    lower = Q.scale(u, de)
+    lower -= Q.scale(upper, L1)
+    lower /= np.asarray(L2, dtype=float)[..., None]
+    return upper, lower, d / (L1 + L2), Q.cross(b, u)
+
+
+def _triangle(base, target, L1, L2, bend_dir, soft, min_angle, angle):
+    """The common part of two_bone and two_bone_directions: the base-target
+    distance d and unit axis u, reach_geometry's values and the unit bend
+    direction b perpendicular to u."""
     axis = target - base
     d = Q.norm(axis)
     u = Q.unscale(axis, np.maximum(d, 1e-12))
-    L1 = np.asarray(L1, dtype=float)
-    de, cos_a, sin_a, psi = reach_geometry(d, L1, L2, soft, min_angle)
+    de, cos_a, sin_a, psi = reach_geometry(d, L1, L2, soft, min_angle, angle)
     # bend direction perpendicular to the axis
     b = bend_dir - Q.scale(u, Q.dot(bend_dir, u))
     bn = Q.norm(b)
@@ -65,26 +93,25 @@ def two_bone(base: np.ndarray, target: np.ndarray, L1, L2,
         b = np.where(degenerate[..., None], fallback, b)
         bn = Q.norm(b)
     b = Q.unscale(b, np.maximum(bn, 1e-12))
-    mid = Q.scale(Q.scale(u, cos_a) + Q.scale(b, sin_a), L1)
-    mid += base
-    end = base + Q.scale(u, de)
-    return mid, end, psi, d / (L1 + L2), Q.cross(b, u)
+    return d, u, de, cos_a, sin_a, psi, b
 
 
-def reach_geometry(d: np.ndarray, L1, L2, soft: float = 0.0, min_angle: float = 0.0):
+def reach_geometry(d: np.ndarray, L1, L2, soft: float = 0.0, min_angle: float = 0.0, angle: bool = True):
     """The triangle of a two-bone limb whose base and target are d apart
     (see two_bone): the distance it reaches de (soft past full extension,
     never folded tighter than min_angle), the cosine and sine of the angle
     at the base between the base->target axis and the first bone, and the
-    interior angle psi at the middle joint."""
+    interior angle psi at the middle joint (None if not `angle`)."""
     L1 = np.asarray(L1, dtype=float)
     L2 = np.asarray(L2, dtype=float)
     # the tightest fold allowed: interior angle >= min_angle
     dmin = np.sqrt(np.maximum(L1 * L1 + L2 * L2 - 2 * L1 * L2 * np.cos(min_angle), 0.0))
     dmin = np.maximum(dmin, np.abs(L1 - L2) + 1e-9)
     de = np.maximum(soft_reach(d, L1 + L2, soft), dmin)
-    cos_psi = np.clip((L1 * L1 + L2 * L2 - de * de) / (2 * L1 * L2), -1.0, 1.0)
-    psi = np.arccos(cos_psi)
+    psi = None
+    if angle:
+        cos_psi = np.clip((L1 * L1 + L2 * L2 - de * de) / (2 * L1 * L2), -1.0, 1.0)
+        psi = np.arccos(cos_psi)
     cos_a = np.clip((L1 * L1 + de * de - L2 * L2) / (2 * L1 * np.maximum(de, 1e-12)), -1.0, 1.0)
     sin_a = np.sqrt(1.0 - cos_a * cos_a)
     return de, cos_a, sin_a, psi

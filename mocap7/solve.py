@@ -939,14 +939,15 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
         b_l = bend[legs]
         b_l -= Q.scale(u[legs], Q.dot(b_l, u[legs]))
         bend[legs] = _unit(b_l) + SP.predict(SP.load("leg"), phi, D_h, side, R_body=R_h) * wl[:, None, None]
-    mid, end, psi, ratio, normal = ik.two_bone(base, target, L1, L2, bend, soft=soft, min_angle=np.radians(25))
+    upper, lower, ratio, normal = ik.two_bone_directions(base, target, L1, L2, bend, soft=soft,
+                                                         min_angle=np.radians(25))
     unreach = np.mean(ratio > 1.0, axis=-1)
     for i, l in enumerate(limbs):
         reach[l["name"]] = float(unreach[i])
     # the bones' directions are unit by the triangle's construction, the normal unit and
     # perpendicular to both
-    D1 = ik.frame_rotation(dir1_T[:, None], hinge_T[:, None], (mid - base) / L1[..., None], normal, True)
-    D2 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], (end - mid) / L2[..., None], normal, True)
+    D1 = ik.frame_rotation(dir1_T[:, None], hinge_T[:, None], upper, normal, True)
+    D2 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], lower, normal, True)
     tw = [i for i, l in enumerate(limbs) if l["twist_share"]]
     if tw:
         # the lower bone takes a share of the end's twist about it (forearm pronation)
@@ -1101,7 +1102,7 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
     a = _unit(a)
     b = Q.cross(u, a)
     # the limb bent towards a (phi = 0): the lower bone runs (de - L1 cos_a) u - L1 sin_a a
-    de, cos_a, sin_a, _ = ik.reach_geometry(d, L1, L2, soft, np.radians(25))
+    de, cos_a, sin_a, _ = ik.reach_geometry(d, L1, L2, soft, np.radians(25), angle=False)
     lower = Q.scale(u, de - L1 * cos_a)
     lower -= Q.scale(a, L1 * sin_a)
     lower /= L2[..., None]

@@ -80,6 +80,19 @@ def test_joint_limits_no_hyperextension_no_folding():
     assert np.all(psi >= np.radians(25) - 1e-9)  # folds no tighter than the limit
 
 
+def test_two_bone_directions_are_two_bones_unit_bones():
+    base, tgt = _targets(300, 0.0, 0.8)
+    base = base + rng.normal(size=(300, 3))
+    tgt = tgt + base
+    bend = rng.normal(size=(300, 3))
+    mid, end, _, ratio, nrm = ik.two_bone(base, tgt, L1, L2, bend, soft=0.005, min_angle=np.radians(25))
+    up, lo, ratio2, nrm2 = ik.two_bone_directions(base, tgt, L1, L2, bend, soft=0.005, min_angle=np.radians(25))
+    assert np.allclose(up, (mid - base) / L1, atol=1e-12)
+    assert np.allclose(lo, (end - mid) / L2, atol=1e-12)
+    assert np.allclose(np.linalg.norm(lo, axis=-1), 1.0, atol=1e-12)
+    assert np.array_equal(ratio, ratio2) and np.array_equal(nrm, nrm2)
+
+
 def test_limb_rotations_carry_the_t_pose_bones_onto_the_solved_ones():
     base, tgt = _targets(200, 0.2, 0.5)
     bend = rng.normal(size=(200, 3))
