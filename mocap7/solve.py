@@ -591,7 +591,7 @@ def _ik_block(character, cal, tg, opts, chest_ok, loc, trans, tpose_m=None, keep
         p_c = None
     _bend_chain(sk, hips, chest, D_h, D_c, grot_T, gpos_T, kin, p_c, irep, "spine")
     # the head in human range of the chest (the neck chain shares what is left)
-    D_head = Q.mul(D_c, _clamp_angle(Q.inv_mul(D_c, D_head), np.radians(NECK_LIMIT_DEG)))
+    D_head = _clamp_relative(D_c, D_head, np.radians(NECK_LIMIT_DEG))
     _bend_chain(sk, chest, head, D_c, D_head, grot_T, gpos_T, kin, p_head, irep, "neck")
     # everything else hanging off the trunk keeps its T-pose locals until solved
     # ---- limbs: the hands' targets (retargeted about the shoulders), the clavicles, then all four limbs at once
@@ -970,8 +970,9 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
     kin.set_globals(B, Q.mul(D2, grot_T[B][:, None]))
     limit = np.radians(np.array([WRIST_LIMIT_DEG if k == "arm" else ANKLE_LIMIT_DEG for k in kinds]))[:, None]
     # wrist / ankle in human range: the end's rotation relative to the bone above, from the T-pose
-    rel = _clamp_angle(Q.inv_mul(D2, D_end), limit)
-    g_c = Q.mul(Q.mul(D2, rel), grot_T[C][:, None])
+    # (within the range D2 rel is the end's own rotation: only the frames beyond it are redone)
+    D_endc = _clamp_relative(D2, D_end, limit)
+    g_c = Q.mul(D_endc, grot_T[C][:, None])
     under = [b in sk.chain(c) for b, c in zip(B, C)]
     for i in range(len(limbs)):
         if under[i]:
@@ -994,16 +995,21 @@ NECK_LIMIT_DEG = 80.0     # the head from the chest
 FLOOR_TOLERANCE_M = 0.005  # a foot may touch 5 mm into the floor (the noise of a planted sensor) before it is lifted
 
 
-def _clamp_angle(q: np.ndarray, limit: float) -> np.ndarray:
-    """Rotations (..., F, 4) with their angle limited to `limit` radians (same
-    axis); limit broadcasts against (..., F)."""
-    ang = Q.angle(q)
+def _clamp_relative(D: np.ndarray, D_end: np.ndarray, limit) -> np.ndarray:
+    """The rotations (..., F, 4) whose turn from D (D^-1 D_end) is limited to
+    `limit` radians about the same axis: D_end itself where it is within the
+    limit, D times the shortened turn elsewhere (only those frames computed);
+    limit broadcasts against (..., F)."""
+    rel = Q.inv_mul(D, D_end)
+    ang = Q.angle(rel)
     over = ang > limit
     if not np.any(over):
-        return q
-    rv = Q.to_rotvec(q)
-    k = np.where(over, limit / np.maximum(ang, 1e-12), 1.0)
-    return np.where(over[..., None], Q.from_rotvec(rv * k[..., None]), q)
+        return D_end
+    idx = np.nonzero(over)
+    k = np.broadcast_to(limit, over.shape)[idx] / np.maximum(ang[idx], 1e-12)
+    out = D_end.copy()
+    out[idx] = Q.mul(D[idx], Q.from_rotvec(Q.to_rotvec(rel[idx]) * k[:, None]))
+    return out
 
 
 def _foot_points(character, side, gpos_T, grot_T) -> np.ndarray:
