@@ -522,6 +522,7 @@ def _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T, irep) -> 
     if chest_ok:
         tg["g_c"], p = bones["chest"]
         tg["p_c"] = tg["p_h"] + (p - tg["p_h_act"]) / r_sp
+    D_hips = None
     for side in ("left", "right"):
         tg[f"g_{side}_hand"], tg[f"p_{side}_wrist"] = bones[f"{side}_hand"]
         # the paper's normal vector: the hinge axis carried by the hand (foot) from the T-pose
@@ -535,8 +536,13 @@ def _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T, irep) -> 
             if limb == "leg" and opts.knee_foot_share < 1.0:
                 # the knee points between the foot and the pelvis: the shank turns with the
                 # foot, the thigh with the hips (tibial and hip rotation share the turn)
-                nh = Q.rotate(Q.mul(tg["g_h"], Q.conj(grot_T[roles["hips"]])), hinge_T)
-                n = opts.knee_foot_share * _unit(n) + (1.0 - opts.knee_foot_share) * nh
+                if D_hips is None:
+                    D_hips = Q.mul(tg["g_h"], Q.conj(grot_T[roles["hips"]]))     # once for both legs
+                nh = Q.rotate(D_hips, hinge_T)
+                n = _unit(n)
+                n *= opts.knee_foot_share
+                nh *= 1.0 - opts.knee_foot_share
+                n += nh
             tg[f"n_{side}_{limb}"] = _unit(n)
 
 
@@ -1038,15 +1044,33 @@ def _keep_above_floor(g_foot, p_ankle, pts, grot_foot):
     lowest is below y = 0 the ankle rises by the difference.
     Returns the ankle targets and the fraction of frames lifted."""
     D = Q.mul(g_foot, Q.conj(grot_foot))
-    # the heights of all the points at once: row 1 of D's rotation matrix times each point
+    # the heights of all the points at once: row 1 of D's rotation matrix (as three
+    # contiguous rows) times each point, the lowest taken across the points' rows
     w, x, y, z = D[:, 0], D[:, 1], D[:, 2], D[:, 3]
-    row_y = np.stack([2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)], axis=-1)
-    low = p_ankle[:, 1] + np.min(row_y @ np.asarray(pts).T, axis=-1)
+    row_y = np.empty((3, len(D)))
+    tmp = np.empty(len(D))
+    for r, (a, b, c, d, sg) in enumerate(((x, y, w, z, 1.0), (x, x, z, z, 0.0), (y, z, w, x, -1.0))):
+        np.multiply(a, b, out=row_y[r])
+        np.multiply(c, d, out=tmp)
+        if sg > 0:                       # 2 (x y + w z)
+            row_y[r] += tmp
+            row_y[r] *= 2.0
+        elif sg < 0:                     # 2 (y z - w x)
+            row_y[r] -= tmp
+            row_y[r] *= 2.0
+        else:                            # 1 - 2 (x x + z z)
+            row_y[r] += tmp
+            row_y[r] *= -2.0
+            row_y[r] += 1.0
+    low = np.min(np.asarray(pts, dtype=float) @ row_y, axis=0)
+    low += p_ankle[:, 1]
     # the world floor is at 0 (the character's floor was moved there by the calibration)
-    lift = np.maximum(-low - FLOOR_TOLERANCE_M, 0.0)
+    lift = np.negative(low, out=low)
+    lift -= FLOOR_TOLERANCE_M
+    np.maximum(lift, 0.0, out=lift)
     out = p_ankle.copy()
     out[:, 1] += lift
-    return out, float(np.mean(lift > 0.002))
+    return out, float(np.count_nonzero(lift > 0.002) / len(lift))
 
 
 WRIST_SIGMA_DEG = (60.0, 40.0, 80.0)   # human ranges: pronation (twist about the forearm), deviation, flexion
