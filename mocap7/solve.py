@@ -838,17 +838,6 @@ def _scaled_rotvecs(rv: np.ndarray, w: np.ndarray) -> np.ndarray:
     return out
 
 
-def _about_axis(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rotations (F, 4) by angles (F,) about one unit axis (3,)."""
-    h = 0.5 * angle
-    out = np.empty(h.shape + (4,))
-    out[:, 0] = np.cos(h)
-    sn = np.sin(h)
-    for i in range(3):
-        np.multiply(sn, axis[i], out=out[:, i + 1])
-    return out
-
-
 def _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_chest, sgn):
     """Lift the clavicle when the hand rises above the shoulder (up to 30 deg)
     and swing it forward when the hand crosses the body or reaches forward
@@ -863,12 +852,17 @@ def _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_chest, sg
     fwd = h[:, 2]
     elev = np.clip(up - 0.2, 0.0, None) * 0.35             # radians of lift
     prot = np.clip(across + 0.1, 0.0, None) * 0.25 + np.clip(fwd - 0.3, 0, None) * 0.1
-    # rotation: lift about the forward axis, protraction about the vertical axis
-    ax_lift = np.array([0.0, 0.0, sgn])    # lifts +X (left) side upwards for the left clavicle
-    ax_prot = np.array([0.0, -sgn, 0.0])   # swings it forwards
-    qz = _about_axis(ax_lift, np.minimum(elev, np.radians(30)))
-    qy = _about_axis(ax_prot, np.minimum(prot, np.radians(25)))
-    Dl = Q.mul(D_chest, Q.mul(qy, qz))
+    # rotation: lift about the forward axis (0, 0, sgn) (lifts the +X (left) side upwards for
+    # the left clavicle), protraction about the vertical axis (0, -sgn, 0) (swings it
+    # forwards): qz = (cz, 0, 0, sz), qy = (cy, 0, sy, 0) and their product qy qz written out
+    hz = 0.5 * np.minimum(elev, np.radians(30))
+    hy = 0.5 * np.minimum(prot, np.radians(25))
+    cz, sz = np.cos(hz), np.sin(hz) * sgn
+    cy, sy = np.cos(hy), np.sin(hy) * -sgn
+    q = np.empty(hz.shape + (4,))
+    for i, (a, b) in enumerate(((cy, cz), (sy, sz), (sy, cz), (cy, sz))):
+        np.multiply(a, b, out=q[:, i])
+    Dl = Q.mul(D_chest, q)
     set_global(cl, Q.mul(Dl, grot_T[cl]))
 
 
