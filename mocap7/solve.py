@@ -958,10 +958,13 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
         t, w0 = Q.dot(W[..., 1:], ax), W[..., 0]
         half = np.where(np.hypot(t, w0) > 1e-9, np.arctan2(t * np.sign(w0 + 1e-300), np.abs(w0)), 0.0)
         half = half * np.array([limbs[i]["twist_share"] for i in tw])[:, None]
-        twist = np.empty(half.shape + (4,))
-        np.cos(half, out=twist[..., 0])
-        twist[..., 1:] = Q.scale(ax, np.sin(half))
-        D2[tw] = Q.mul(D2[tw], twist)
+        # D2 (cos h, sin h ax) = cos h D2 + sin h (D2 (0, ax)): the product with the constant
+        # pure quaternion (0, ax) is one matrix product per limb
+        D2t = D2[tw]
+        twisted = Q.scale(Q.mul(D2t, np.concatenate([np.zeros(ax.shape[:-1] + (1,)), ax], axis=-1)),
+                          np.sin(half))
+        twisted += Q.scale(D2t, np.cos(half))
+        D2[tw] = twisted
     # the globals: the base, joints between base and middle (twist bones) follow it, the middle, then the end
     kin.set_globals(A, Q.mul(D1, grot_T[A][:, None]))
     for i in range(len(limbs)):
