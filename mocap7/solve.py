@@ -870,6 +870,14 @@ BEND_MOTION = {"arm": (0.0, 0.0, 1.0), "leg": (0.0, 0.0, -1.0)}   # T-pose: elbo
 POLE = {"arm": (0.0, -1.0, -0.3), "leg": (0.0, 0.0, 1.0)}         # body-relative: elbows down and back, knees forward
 
 
+def _rows(idx: list):
+    """An index list as a slice where its indices are consecutive (rows of the
+    stacked limbs as views, not gathered copies), else the list itself."""
+    if idx and idx == list(range(idx[0], idx[-1] + 1)):
+        return slice(idx[0], idx[-1] + 1)
+    return idx
+
+
 def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
     """Two-bone IK of several limbs at once, stacked on a leading axis.
 
@@ -900,9 +908,10 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
     # the limb bends in the plane whose normal is the end sensor's hinge axis (made in _sensor_targets)
     sw = [i for i, l in enumerate(limbs) if l["kind"] == "arm" and l["swivel"] == "wrist"]
     nv = [i for i in range(len(limbs)) if i not in sw]
+    i_sw, i_nv = _rows(sw), _rows(nv)
     bend_n = np.empty_like(u)
     if nv:
-        bend_n[nv] = Q.cross(u[nv], np.stack([limbs[i]["normal_end"] for i in nv]))
+        bend_n[i_nv] = Q.cross(u[i_nv], np.stack([limbs[i]["normal_end"] for i in nv]))
     if sw:
         prior = None
         wp = np.array([limbs[i]["prior_weight"] for i in sw], dtype=float)
@@ -912,11 +921,11 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
             side = np.array([1.0 if limbs[i]["name"].startswith("left") else -1.0 for i in sw])
             D_c = limbs[sw[0]]["D_body"]
             R_c = SP.body_matrix(D_c)                  # one conversion for both arms, both steps
-            phi = SP.limb_features(D_c, base[sw], target[sw], D_end[sw], (L1[sw] + L2[sw])[:, 0],
-                                   dir2_T[sw], hinge_T[sw], side, R_body=R_c)
+            phi = SP.limb_features(D_c, base[i_sw], target[i_sw], D_end[i_sw], (L1[i_sw] + L2[i_sw])[:, 0],
+                                   dir2_T[i_sw], hinge_T[i_sw], side, R_body=R_c)
             prior = SP.predict(SP.load("arm"), phi, D_c, side, R_body=R_c) * wp[:, None, None]
-        bend_n[sw] = _swivel_by_wrist(base[sw], target[sw], L1[sw], L2[sw], D_end[sw], dir1_T[sw], dir2_T[sw],
-                                      hinge_T[sw], soft[sw], box=box, prior=prior)
+        bend_n[i_sw] = _swivel_by_wrist(base[i_sw], target[i_sw], L1[i_sw], L2[i_sw], D_end[i_sw], dir1_T[i_sw],
+                                        dir2_T[i_sw], hinge_T[i_sw], soft[i_sw], box=box, prior=prior)
     # (vectors times a number each with quat.scale, a component at a time; bend_n's length
     # once for the weight and the unit)
     ln = Q.norm(bend_n)
@@ -927,6 +936,7 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
     bend = Q.scale(Q.unscale(bend_n, np.maximum(ln, 1e-12)), w)
     bend += Q.scale(_unit(pole), 1 - w)
     legs = [i for i, l in enumerate(limbs) if l["kind"] == "leg" and l["prior_weight"]]
+    i_legs = _rows(legs)
     if legs:
         # where people hold their knees with the foot so (swivel_prior.py), added with its
         # weight to the unit bend direction (perpendicular to the hip-ankle axis)
@@ -934,11 +944,11 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
         wl = np.array([limbs[i]["prior_weight"] for i in legs], dtype=float)
         D_h = limbs[legs[0]]["D_body"]
         R_h = SP.body_matrix(D_h)
-        phi = SP.limb_features(D_h, base[legs], target[legs], D_end[legs], (L1[legs] + L2[legs])[:, 0],
-                               dir2_T[legs], hinge_T[legs], side, R_body=R_h)
-        b_l = bend[legs]
-        b_l -= Q.scale(u[legs], Q.dot(b_l, u[legs]))
-        bend[legs] = _unit(b_l) + SP.predict(SP.load("leg"), phi, D_h, side, R_body=R_h) * wl[:, None, None]
+        phi = SP.limb_features(D_h, base[i_legs], target[i_legs], D_end[i_legs],
+                               (L1[i_legs] + L2[i_legs])[:, 0], dir2_T[i_legs], hinge_T[i_legs], side, R_body=R_h)
+        b_l = bend[i_legs]
+        b_l -= Q.scale(u[i_legs], Q.dot(b_l, u[i_legs]))
+        bend[i_legs] = _unit(b_l) + SP.predict(SP.load("leg"), phi, D_h, side, R_body=R_h) * wl[:, None, None]
     upper, lower, ratio, normal = ik.two_bone_directions(base, target, L1, L2, bend, soft=soft,
                                                          min_angle=np.radians(25))
     unreach = np.mean(ratio > 1.0, axis=-1)
@@ -949,22 +959,23 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
     D1 = ik.frame_rotation(dir1_T[:, None], hinge_T[:, None], upper, normal, True)
     D2 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], lower, normal, True)
     tw = [i for i, l in enumerate(limbs) if l["twist_share"]]
+    i_tw = _rows(tw)
     if tw:
         # the lower bone takes a share of the end's twist about it (forearm pronation)
         # (the twist of W about the bone has half angle atan2(v . axis, w), taken the short way;
         # its share is the same turn scaled)
-        W = Q.inv_mul(D2[tw], D_end[tw])
-        ax = dir2_T[tw][:, None]
+        W = Q.inv_mul(D2[i_tw], D_end[i_tw])
+        ax = dir2_T[i_tw][:, None]
         t, w0 = Q.dot(W[..., 1:], ax), W[..., 0]
         half = np.where(np.hypot(t, w0) > 1e-9, np.arctan2(t * np.sign(w0 + 1e-300), np.abs(w0)), 0.0)
         half = half * np.array([limbs[i]["twist_share"] for i in tw])[:, None]
         # D2 (cos h, sin h ax) = cos h D2 + sin h (D2 (0, ax)): the product with the constant
         # pure quaternion (0, ax) is one matrix product per limb
-        D2t = D2[tw]
+        D2t = D2[i_tw]
         twisted = Q.scale(Q.mul(D2t, np.concatenate([np.zeros(ax.shape[:-1] + (1,)), ax], axis=-1)),
                           np.sin(half))
         twisted += Q.scale(D2t, np.cos(half))
-        D2[tw] = twisted
+        D2[i_tw] = twisted
     # the globals: the base, joints between base and middle (twist bones) follow it, the middle, then the end
     kin.set_globals(A, Q.mul(D1, grot_T[A][:, None]))
     for i in range(len(limbs)):
