@@ -196,6 +196,18 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
         t = cross(q[1:], v)
         t *= 2.0
         return cross(q[1:], t) + v + q[0] * t
+    return _rotate_components(q, v)
+
+
+def _componentwise(q: np.ndarray, v: np.ndarray) -> bool:
+    """rotate(q, v) takes its component-wise path (many rotations of many vectors)."""
+    return (q.ndim > 1 and v.ndim > 1 and not _one_per_row(v, q) and not _one_per_row(q, v))
+
+
+def _rotate_components(q: np.ndarray, v: np.ndarray, _inverse: bool = False) -> np.ndarray:
+    """rotate's path for many rotations of many vectors (broadcasting), or
+    by conj(q) (_inverse)."""
+    sh = np.broadcast_shapes(q.shape[:-1], v.shape[:-1])
     # t = 2 u x v, out = v + w t + u x t (a component at a time: no broadcast of w over xyz)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
@@ -208,6 +220,9 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
         t[i] -= tmp
         t[i] *= 2.0
     tx, ty, tz = t
+    # by conj(q) = (w, -u): t and w t change sign, u x t does not (the same values as
+    # rotating by the conjugate, without making it)
+    w_term = np.subtract if _inverse else np.add
     for i, (p1, s1, p2, s2, ti, vi) in enumerate(((y, tz, z, ty, tx, vx), (z, tx, x, tz, ty, vy),
                                                   (x, ty, y, tx, tz, vz))):
         np.multiply(p1, s1, out=acc)
@@ -215,7 +230,7 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
         acc -= tmp
         acc += vi
         np.multiply(w, ti, out=tmp)
-        np.add(acc, tmp, out=out[..., i])
+        w_term(acc, tmp, out=out[..., i])
     return out
 
 
@@ -268,6 +283,10 @@ def _rotate_const(q: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 
 def inv_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """rotate(conj(q), v) (for many rotations of many vectors without making
+    the conjugates: the same values)."""
+    if _componentwise(q, v):
+        return _rotate_components(q, v, _inverse=True)
     return rotate(conj(q), v)
 
 
