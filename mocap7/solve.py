@@ -717,15 +717,18 @@ class _Kin:
         self._drop(j)
         self.Gc[j] = g
 
-    def set_globals(self, joints, g):
+    def set_globals(self, joints, g, parents_g=None):
         """set_global of several joints at once, g (n, F, 4); no joint may
-        lie in another's subtree or be its parent."""
+        lie in another's subtree or be its parent. parents_g: the parents'
+        globals stacked (n, F, 4) if the caller has them (else gathered)."""
         par = [self.sk.parents[j] for j in joints]
         if min(par) < 0:
             for j, gj in zip(joints, g):
                 self.set_global(j, gj)
             return
-        loc = Q.inv_mul(np.stack([self.glob(p) for p in par]), g)
+        if parents_g is None:
+            parents_g = np.stack([self.glob(p) for p in par])
+        loc = Q.inv_mul(parents_g, g)
         for i, j in enumerate(joints):
             self.L[j] = loc[i]
             self._drop(j)
@@ -977,11 +980,14 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
         twisted += Q.scale(D2t, np.cos(half))
         D2[i_tw] = twisted
     # the globals: the base, joints between base and middle (twist bones) follow it, the middle, then the end
-    kin.set_globals(A, Q.mul(D1, grot_T[A][:, None]))
+    g_A = Q.mul(D1, grot_T[A][:, None])
+    kin.set_globals(A, g_A)
     for i in range(len(limbs)):
         for j in _chain_between(sk, A[i], B[i])[:-1]:
             kin.set_global(j, Q.mul(D1[i], grot_T[j]))
-    kin.set_globals(B, Q.mul(D2, grot_T[B][:, None]))
+    g_B = Q.mul(D2, grot_T[B][:, None])
+    # (the middle joints' parents are the bases themselves unless twist bones lie between)
+    kin.set_globals(B, g_B, g_A if all(sk.parents[b] == a for a, b in zip(A, B)) else None)
     limit = np.radians(np.array([WRIST_LIMIT_DEG if k == "arm" else ANKLE_LIMIT_DEG for k in kinds]))[:, None]
     # wrist / ankle in human range: the end's rotation relative to the bone above, from the T-pose
     # (within the range D2 rel is the end's own rotation: only the frames beyond it are redone)
@@ -993,7 +999,7 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
             for j in _chain_between(sk, B[i], C[i])[:-1]:
                 kin.set_global(j, Q.mul(D2[i], grot_T[j]))
     if all(under):
-        kin.set_globals(C, g_c)
+        kin.set_globals(C, g_c, g_B if all(sk.parents[c] == b for b, c in zip(B, C)) else None)
     else:
         for i in range(len(limbs)):
             if under[i]:
