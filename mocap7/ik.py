@@ -127,7 +127,28 @@ def frame_rotation(a_from: np.ndarray, b_from: np.ndarray, a_to: np.ndarray, b_t
 
     The quaternion of the target frame times the inverse of the source's
     (each from its orthonormal basis, quat.from_frame)."""
-    return Q.mul(Q.from_frame(a_to, b_to, orthonormal), Q.conj(Q.from_frame(a_from, b_from)))
+    return Q.mul(Q.from_frame(a_to, b_to, orthonormal), _source_inverse(a_from, b_from))
+
+
+_SOURCES: dict = {}
+
+
+def _source_inverse(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """conj(quat.from_frame(a, b)), remembered for small constant frames (the
+    T-pose's bones, the same for every block: dozens of tiny operations
+    each time otherwise); read-only."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if a.size > 48 or b.size > 48:
+        return Q.conj(Q.from_frame(a, b))
+    key = (a.shape, b.shape, a.tobytes(), b.tobytes())
+    q = _SOURCES.get(key)
+    if q is None:
+        if len(_SOURCES) > 256:
+            _SOURCES.clear()
+        q = Q.conj(Q.from_frame(a, b))
+        q.setflags(write=False)
+        _SOURCES[key] = q
+    return q
 
 
 def limb_rotations(base, mid, end, dir1_T, dir2_T, hinge_T, normal):
