@@ -196,6 +196,18 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
         t = cross(q[1:], v)
         t *= 2.0
         return cross(q[1:], t) + v + q[0] * t
+    return _rotate_components(q, v)
+
+
+def _componentwise(q: np.ndarray, v: np.ndarray) -> bool:
+    """rotate(q, v) takes its component-wise path (many rotations of many vectors)."""
+    return (q.ndim > 1 and v.ndim > 1 and not _one_per_row(v, q) and not _one_per_row(q, v))
+
+
+def _rotate_components(q: np.ndarray, v: np.ndarray, _inverse: bool = False) -> np.ndarray:
+    """rotate's path for many rotations of many vectors (broadcasting), or
+    by conj(q) (_inverse)."""
+    sh = np.broadcast_shapes(q.shape[:-1], v.shape[:-1])
     # t = 2 u x v, out = v + w t + u x t (a component at a time: no broadcast of w over xyz)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
@@ -208,6 +220,9 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
         t[i] -= tmp
         t[i] *= 2.0
     tx, ty, tz = t
+    # by conj(q) = (w, -u): t and w t change sign, u x t does not (the same values as
+    # rotating by the conjugate, without making it)
+    w_term = np.subtract if _inverse else np.add
     for i, (p1, s1, p2, s2, ti, vi) in enumerate(((y, tz, z, ty, tx, vx), (z, tx, x, tz, ty, vy),
                                                   (x, ty, y, tx, tz, vz))):
         np.multiply(p1, s1, out=acc)
@@ -215,7 +230,7 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
         acc -= tmp
         acc += vi
         np.multiply(w, ti, out=tmp)
-        np.add(acc, tmp, out=out[..., i])
+        w_term(acc, tmp, out=out[..., i])
     return out
 
 
@@ -268,6 +283,10 @@ def _rotate_const(q: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 
 def inv_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """rotate(conj(q), v) (for many rotations of many vectors without making
+    the conjugates: the same values)."""
+    if _componentwise(q, v):
+        return _rotate_components(q, v, _inverse=True)
     return rotate(conj(q), v)
 
 
@@ -321,16 +340,19 @@ def from_frame(x: np.ndarray, y: np.ndarray, orthonormal: bool = False) -> np.nd
     m01, m11, m21 = y[..., 0], y[..., 1], y[..., 2]
     m02, m12, m22 = z[..., 0], z[..., 1], z[..., 2]
     q = np.empty(x.shape[:-1] + (4,))
-    q[..., 0] = 1.0 + m00 + m11 + m22
-    q[..., 1] = 1.0 + m00 - m11 - m22
-    q[..., 2] = 1.0 - m00 + m11 - m22
-    q[..., 3] = 1.0 - m00 - m11 + m22
+    # 1 +- m00 +- m11 +- m22 (summed left to right) straight into the components
+    for i, (s0, s1, s2) in enumerate(((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))):
+        qi = q[..., i]
+        (np.add(m00, 1.0, out=qi) if s0 > 0 else np.subtract(1.0, m00, out=qi))
+        (np.add if s1 > 0 else np.subtract)(qi, m11, out=qi)
+        (np.add if s2 > 0 else np.subtract)(qi, m22, out=qi)
     np.maximum(q, 0.0, out=q)
     np.sqrt(q, out=q)
     q *= 0.5
-    q[..., 1] = np.copysign(q[..., 1], m21 - m12)
-    q[..., 2] = np.copysign(q[..., 2], m02 - m20)
-    q[..., 3] = np.copysign(q[..., 3], m10 - m01)
+    d = np.empty(q.shape[:-1])
+    for i, (a, b) in enumerate(((m21, m12), (m02, m20), (m10, m01))):
+        np.subtract(a, b, out=d)
+        np.copysign(q[..., i + 1], d, out=q[..., i + 1])
     return q
 
 

@@ -339,7 +339,7 @@ def _limb_axes(character, side, limb, gpos_T):
     bend_motion = np.array([0.0, 0.0, 1.0]) if limb == "arm" else np.array([0.0, 0.0, -1.0])
     d1 = _unit(gpos_T[b] - gpos_T[a])
     d2 = _unit(gpos_T[c] - gpos_T[b])
-    return d1, d2, _unit(np.cross(d1, bend_motion))
+    return d1, d2, _unit(Q.cross(d1, bend_motion))
 
 
 def _sole_points(character, side, grot_T) -> list:
@@ -442,13 +442,19 @@ def _bones(cal, wpos, wquat, sites, positions=None):
     joint position = sensor - g mount offset. Returns {site: (g (F, 4), p (F, 3))};
     positions: the sites whose p is wanted (None: all; the others' p is None)."""
     all_sites = list(cal.sites)
-    ks = [all_sites.index(x) for x in sites]
-    g = Q.mul(np.swapaxes(wquat[:, ks], 0, 1), Q.conj(np.asarray(cal.mount_rot, dtype=float)[ks])[:, None])
-    pi = [i for i, x in enumerate(sites) if positions is None or x in positions]
-    kp = [ks[i] for i in pi]
-    p = np.swapaxes(wpos[:, kp], 0, 1) - Q.rotate(g[pi], np.asarray(cal.mount_off, dtype=float)[kp][:, None])
-    ps = dict(zip(pi, p))
-    return {x: (g[i], ps.get(i)) for i, x in enumerate(sites)}
+    mount_inv = Q.conj(np.asarray(cal.mount_rot, dtype=float))
+    mount_off = np.asarray(cal.mount_off, dtype=float)
+    out = {}
+    for x in sites:
+        # a site at a time from its (strided) column: no gathered copy of the sensors
+        k = all_sites.index(x)
+        g = Q.mul(wquat[:, k], mount_inv[k])
+        p = None
+        if positions is None or x in positions:
+            p = Q.rotate(g, mount_off[k])
+            np.subtract(wpos[:, k], p, out=p)
+        out[x] = (g, p)
+    return out
 
 
 def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep, threads=1) -> dict:
@@ -518,6 +524,7 @@ def _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T, irep) -> 
     if chest_ok:
         tg["g_c"], p = bones["chest"]
         tg["p_c"] = tg["p_h"] + (p - tg["p_h_act"]) / r_sp
+    D_hips = None
     for side in ("left", "right"):
         tg[f"g_{side}_hand"], tg[f"p_{side}_wrist"] = bones[f"{side}_hand"]
         # the paper's normal vector: the hinge axis carried by the hand (foot) from the T-pose
@@ -531,8 +538,13 @@ def _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T, irep) -> 
             if limb == "leg" and opts.knee_foot_share < 1.0:
                 # the knee points between the foot and the pelvis: the shank turns with the
                 # foot, the thigh with the hips (tibial and hip rotation share the turn)
-                nh = Q.rotate(Q.mul(tg["g_h"], Q.conj(grot_T[roles["hips"]])), hinge_T)
-                n = opts.knee_foot_share * _unit(n) + (1.0 - opts.knee_foot_share) * nh
+                if D_hips is None:
+                    D_hips = Q.mul(tg["g_h"], Q.conj(grot_T[roles["hips"]]))     # once for both legs
+                nh = Q.rotate(D_hips, hinge_T)
+                n = _unit(n)
+                n *= opts.knee_foot_share
+                nh *= 1.0 - opts.knee_foot_share
+                n += nh
             tg[f"n_{side}_{limb}"] = _unit(n)
 
 
@@ -587,7 +599,7 @@ def _ik_block(character, cal, tg, opts, chest_ok, loc, trans, tpose_m=None, keep
         p_c = None
     _bend_chain(sk, hips, chest, D_h, D_c, grot_T, gpos_T, kin, p_c, irep, "spine")
     # the head in human range of the chest (the neck chain shares what is left)
-    D_head = Q.mul(D_c, _clamp_angle(Q.inv_mul(D_c, D_head), np.radians(NECK_LIMIT_DEG)))
+    D_head = _clamp_relative(D_c, D_head, np.radians(NECK_LIMIT_DEG))
     _bend_chain(sk, chest, head, D_c, D_head, grot_T, gpos_T, kin, p_head, irep, "neck")
     # everything else hanging off the trunk keeps its T-pose locals until solved
     # ---- limbs: the hands' targets (retargeted about the shoulders), the clavicles, then all four limbs at once
@@ -707,15 +719,18 @@ class _Kin:
         self._drop(j)
         self.Gc[j] = g
 
-    def set_globals(self, joints, g):
+    def set_globals(self, joints, g, parents_g=None):
         """set_global of several joints at once, g (n, F, 4); no joint may
-        lie in another's subtree or be its parent."""
+        lie in another's subtree or be its parent. parents_g: the parents'
+        globals stacked (n, F, 4) if the caller has them (else gathered)."""
         par = [self.sk.parents[j] for j in joints]
         if min(par) < 0:
             for j, gj in zip(joints, g):
                 self.set_global(j, gj)
             return
-        loc = Q.inv_mul(np.stack([self.glob(p) for p in par]), g)
+        if parents_g is None:
+            parents_g = np.stack([self.glob(p) for p in par])
+        loc = Q.inv_mul(parents_g, g)
         for i, j in enumerate(joints):
             self.L[j] = loc[i]
             self._drop(j)
@@ -782,7 +797,7 @@ def _bend_chain(sk, top, bottom, D_top, D_bottom, grot_T, gpos_T, kin, target, i
                   for i, j in enumerate(chain)])
     # slerp(D_top, D_bottom, w) for all joints at once: D_top exp(w log(D_top^-1 D_bottom))
     rv = Q.to_rotvec(Q.inv_mul(D_top, D_bottom))
-    D = Q.mul(D_top, Q.from_rotvec(w[:, None, None] * rv))
+    D = Q.mul(D_top, _scaled_rotvecs(rv, w))
     g = Q.mul(D, grot_T[chain][:, None])                   # the chain's globals (m, F, 4)
     if target is not None and len(chain) >= 2:
         # swing: rotate the joints above `bottom` about the first chain joint so bottom hits
@@ -792,23 +807,39 @@ def _bend_chain(sk, top, bottom, D_top, D_bottom, grot_T, gpos_T, kin, target, i
         p_first = P[:, first]
         cur = np.sum(Q.rotate(g[:-1], kin.off_m[chain[1:]][:, None]), axis=0)
         want = target - p_first
-        rv = Q.to_rotvec(Q.between(cur, want))
-        ang = Q.norm(rv)
+        S = Q.between(cur, want)
+        ang = Q.angle(S)
         lim = np.radians(25.0)
-        S = Q.from_rotvec(rv * np.where(ang > lim, lim / np.maximum(ang, 1e-9), 1.0)[:, None])
+        over = ang > lim
+        if np.any(over):
+            # the swing limited to lim about the same axis (within the limit it is the
+            # shortest rotation itself: no round trip through the rotation vector)
+            rv = Q.to_rotvec(S[over])
+            S[over] = Q.from_rotvec(rv * (lim / np.maximum(ang[over], 1e-9))[:, None])
         irep[f"{name}_reach_swing_deg_mean"] = round(float(np.degrees(ang).mean()), 3)
         g[:-1] = Q.mul(S, g[:-1])
     kin.set_chain(chain, g)
 
 
-def _about_axis(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rotations (F, 4) by angles (F,) about one unit axis (3,)."""
-    h = 0.5 * angle
-    out = np.empty(h.shape + (4,))
-    out[:, 0] = np.cos(h)
-    sn = np.sin(h)
-    for i in range(3):
-        np.multiply(sn, axis[i], out=out[:, i + 1])
+def _scaled_rotvecs(rv: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """quat.from_rotvec(w[:, None, None] * rv) (m, F, 4) for rotation vectors
+    rv (F, 3) and scales w (m,): rv's length taken once, each scale's
+    rotation made from (F,) rows (cos and sin of the half angles, the
+    vector part rv times w sin(h) / (w |rv|))."""
+    ang = Q.norm(rv)
+    out = np.empty(w.shape + rv.shape[:-1] + (4,))
+    for i, wi in enumerate(w.tolist()):
+        a = ang * wi
+        h = 0.5 * a
+        np.cos(h, out=out[i, :, 0])
+        small = a <= 1e-12
+        with np.errstate(invalid="ignore", divide="ignore"):
+            k = np.sin(h) / a
+        if np.any(small):
+            k[small] = 0.5 - a[small] * a[small] / 48.0
+        k *= wi
+        for c in range(3):
+            np.multiply(rv[:, c], k, out=out[i, :, c + 1])
     return out
 
 
@@ -826,17 +857,30 @@ def _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_chest, sg
     fwd = h[:, 2]
     elev = np.clip(up - 0.2, 0.0, None) * 0.35             # radians of lift
     prot = np.clip(across + 0.1, 0.0, None) * 0.25 + np.clip(fwd - 0.3, 0, None) * 0.1
-    # rotation: lift about the forward axis, protraction about the vertical axis
-    ax_lift = np.array([0.0, 0.0, sgn])    # lifts +X (left) side upwards for the left clavicle
-    ax_prot = np.array([0.0, -sgn, 0.0])   # swings it forwards
-    qz = _about_axis(ax_lift, np.minimum(elev, np.radians(30)))
-    qy = _about_axis(ax_prot, np.minimum(prot, np.radians(25)))
-    Dl = Q.mul(D_chest, Q.mul(qy, qz))
+    # rotation: lift about the forward axis (0, 0, sgn) (lifts the +X (left) side upwards for
+    # the left clavicle), protraction about the vertical axis (0, -sgn, 0) (swings it
+    # forwards): qz = (cz, 0, 0, sz), qy = (cy, 0, sy, 0) and their product qy qz written out
+    hz = 0.5 * np.minimum(elev, np.radians(30))
+    hy = 0.5 * np.minimum(prot, np.radians(25))
+    cz, sz = np.cos(hz), np.sin(hz) * sgn
+    cy, sy = np.cos(hy), np.sin(hy) * -sgn
+    q = np.empty(hz.shape + (4,))
+    for i, (a, b) in enumerate(((cy, cz), (sy, sz), (sy, cz), (cy, sz))):
+        np.multiply(a, b, out=q[:, i])
+    Dl = Q.mul(D_chest, q)
     set_global(cl, Q.mul(Dl, grot_T[cl]))
 
 
 BEND_MOTION = {"arm": (0.0, 0.0, 1.0), "leg": (0.0, 0.0, -1.0)}   # T-pose: elbows bend forward, knees backward
 POLE = {"arm": (0.0, -1.0, -0.3), "leg": (0.0, 0.0, 1.0)}         # body-relative: elbows down and back, knees forward
+
+
+def _rows(idx: list):
+    """An index list as a slice where its indices are consecutive (rows of the
+    stacked limbs as views, not gathered copies), else the list itself."""
+    if idx and idx == list(range(idx[0], idx[-1] + 1)):
+        return slice(idx[0], idx[-1] + 1)
+    return idx
 
 
 def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
@@ -863,15 +907,16 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
     L2 = np.linalg.norm(gpos_T[C] - gpos_T[B], axis=-1)[:, None]
     dir1_T = _unit(gpos_T[B] - gpos_T[A])                          # (n, 3)
     dir2_T = _unit(gpos_T[C] - gpos_T[B])
-    hinge_T = _unit(np.cross(dir1_T, np.array([BEND_MOTION[k] for k in kinds])))
+    hinge_T = _unit(Q.cross(dir1_T, np.array([BEND_MOTION[k] for k in kinds])))
     D_end = Q.mul(np.stack([l["g_end"] for l in limbs]), Q.conj(grot_T[C])[:, None])
     u = _unit(target - base)
     # the limb bends in the plane whose normal is the end sensor's hinge axis (made in _sensor_targets)
     sw = [i for i, l in enumerate(limbs) if l["kind"] == "arm" and l["swivel"] == "wrist"]
     nv = [i for i in range(len(limbs)) if i not in sw]
+    i_sw, i_nv = _rows(sw), _rows(nv)
     bend_n = np.empty_like(u)
     if nv:
-        bend_n[nv] = Q.cross(u[nv], np.stack([limbs[i]["normal_end"] for i in nv]))
+        bend_n[i_nv] = Q.cross(u[i_nv], np.stack([limbs[i]["normal_end"] for i in nv]))
     if sw:
         prior = None
         wp = np.array([limbs[i]["prior_weight"] for i in sw], dtype=float)
@@ -880,64 +925,83 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
             # the arms' bodies are the chest (one D for all)
             side = np.array([1.0 if limbs[i]["name"].startswith("left") else -1.0 for i in sw])
             D_c = limbs[sw[0]]["D_body"]
-            phi = SP.limb_features(D_c, base[sw], target[sw], D_end[sw], (L1[sw] + L2[sw])[:, 0],
-                                   dir2_T[sw], hinge_T[sw], side)
-            prior = SP.predict(SP.load("arm"), phi, D_c, side) * wp[:, None, None]
-        bend_n[sw] = _swivel_by_wrist(base[sw], target[sw], L1[sw], L2[sw], D_end[sw], dir1_T[sw], dir2_T[sw],
-                                      hinge_T[sw], soft[sw], box=box, prior=prior)
-    w = np.clip(Q.norm(bend_n) / 0.4, 0.0, 1.0)[..., None]
+            R_c = SP.body_matrix(D_c)                  # one conversion for both arms, both steps
+            phi = SP.limb_features(D_c, base[i_sw], target[i_sw], D_end[i_sw], (L1[i_sw] + L2[i_sw])[:, 0],
+                                   dir2_T[i_sw], hinge_T[i_sw], side, R_body=R_c)
+            prior = SP.predict(SP.load("arm"), phi, D_c, side, R_body=R_c) * wp[:, None, None]
+        bend_n[i_sw] = _swivel_by_wrist(base[i_sw], target[i_sw], L1[i_sw], L2[i_sw], D_end[i_sw], dir1_T[i_sw],
+                                        dir2_T[i_sw], hinge_T[i_sw], soft[i_sw], box=box, prior=prior)
+    # (vectors times a number each with quat.scale, a component at a time; bend_n's length
+    # once for the weight and the unit)
+    ln = Q.norm(bend_n)
+    w = np.clip(ln / 0.4, 0.0, 1.0)
     pole = Q.rotate(np.stack([l["D_body"] for l in limbs]),
                     np.array([POLE[k] for k in kinds])[:, None])
-    pole = pole - Q.dot(pole, u)[..., None] * u
-    bend = w * _unit(bend_n) + (1 - w) * _unit(pole)
+    pole -= Q.scale(u, Q.dot(pole, u))
+    bend = Q.scale(Q.unscale(bend_n, np.maximum(ln, 1e-12)), w)
+    bend += Q.scale(_unit(pole), 1 - w)
     legs = [i for i, l in enumerate(limbs) if l["kind"] == "leg" and l["prior_weight"]]
+    i_legs = _rows(legs)
     if legs:
         # where people hold their knees with the foot so (swivel_prior.py), added with its
         # weight to the unit bend direction (perpendicular to the hip-ankle axis)
         side = np.array([1.0 if limbs[i]["name"].startswith("left") else -1.0 for i in legs])
         wl = np.array([limbs[i]["prior_weight"] for i in legs], dtype=float)
         D_h = limbs[legs[0]]["D_body"]
-        phi = SP.limb_features(D_h, base[legs], target[legs], D_end[legs], (L1[legs] + L2[legs])[:, 0],
-                               dir2_T[legs], hinge_T[legs], side)
-        b_l = bend[legs] - Q.dot(bend[legs], u[legs])[..., None] * u[legs]
-        bend[legs] = _unit(b_l) + SP.predict(SP.load("leg"), phi, D_h, side) * wl[:, None, None]
-    mid, end, psi, ratio, normal = ik.two_bone(base, target, L1, L2, bend, soft=soft, min_angle=np.radians(25))
+        R_h = SP.body_matrix(D_h)
+        phi = SP.limb_features(D_h, base[i_legs], target[i_legs], D_end[i_legs],
+                               (L1[i_legs] + L2[i_legs])[:, 0], dir2_T[i_legs], hinge_T[i_legs], side, R_body=R_h)
+        b_l = bend[i_legs]
+        b_l -= Q.scale(u[i_legs], Q.dot(b_l, u[i_legs]))
+        bend[i_legs] = _unit(b_l) + SP.predict(SP.load("leg"), phi, D_h, side, R_body=R_h) * wl[:, None, None]
+    upper, lower, ratio, normal = ik.two_bone_directions(base, target, L1, L2, bend, soft=soft,
+                                                         min_angle=np.radians(25))
     unreach = np.mean(ratio > 1.0, axis=-1)
     for i, l in enumerate(limbs):
         reach[l["name"]] = float(unreach[i])
     # the bones' directions are unit by the triangle's construction, the normal unit and
     # perpendicular to both
-    D1 = ik.frame_rotation(dir1_T[:, None], hinge_T[:, None], (mid - base) / L1[..., None], normal, True)
-    D2 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], (end - mid) / L2[..., None], normal, True)
+    D1 = ik.frame_rotation(dir1_T[:, None], hinge_T[:, None], upper, normal, True)
+    D2 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], lower, normal, True)
     tw = [i for i, l in enumerate(limbs) if l["twist_share"]]
+    i_tw = _rows(tw)
     if tw:
         # the lower bone takes a share of the end's twist about it (forearm pronation)
         # (the twist of W about the bone has half angle atan2(v . axis, w), taken the short way;
         # its share is the same turn scaled)
-        W = Q.inv_mul(D2[tw], D_end[tw])
-        ax = dir2_T[tw][:, None]
+        W = Q.inv_mul(D2[i_tw], D_end[i_tw])
+        ax = dir2_T[i_tw][:, None]
         t, w0 = Q.dot(W[..., 1:], ax), W[..., 0]
         half = np.where(np.hypot(t, w0) > 1e-9, np.arctan2(t * np.sign(w0 + 1e-300), np.abs(w0)), 0.0)
         half = half * np.array([limbs[i]["twist_share"] for i in tw])[:, None]
-        twist = np.concatenate([np.cos(half)[..., None], np.sin(half)[..., None] * ax], axis=-1)
-        D2[tw] = Q.mul(D2[tw], twist)
+        # D2 (cos h, sin h ax) = cos h D2 + sin h (D2 (0, ax)): the product with the constant
+        # pure quaternion (0, ax) is one matrix product per limb
+        D2t = D2[i_tw]
+        twisted = Q.scale(Q.mul(D2t, np.concatenate([np.zeros(ax.shape[:-1] + (1,)), ax], axis=-1)),
+                          np.sin(half))
+        twisted += Q.scale(D2t, np.cos(half))
+        D2[i_tw] = twisted
     # the globals: the base, joints between base and middle (twist bones) follow it, the middle, then the end
-    kin.set_globals(A, Q.mul(D1, grot_T[A][:, None]))
+    g_A = Q.mul(D1, grot_T[A][:, None])
+    kin.set_globals(A, g_A)
     for i in range(len(limbs)):
         for j in _chain_between(sk, A[i], B[i])[:-1]:
             kin.set_global(j, Q.mul(D1[i], grot_T[j]))
-    kin.set_globals(B, Q.mul(D2, grot_T[B][:, None]))
+    g_B = Q.mul(D2, grot_T[B][:, None])
+    # (the middle joints' parents are the bases themselves unless twist bones lie between)
+    kin.set_globals(B, g_B, g_A if all(sk.parents[b] == a for a, b in zip(A, B)) else None)
     limit = np.radians(np.array([WRIST_LIMIT_DEG if k == "arm" else ANKLE_LIMIT_DEG for k in kinds]))[:, None]
     # wrist / ankle in human range: the end's rotation relative to the bone above, from the T-pose
-    rel = _clamp_angle(Q.inv_mul(D2, D_end), limit)
-    g_c = Q.mul(Q.mul(D2, rel), grot_T[C][:, None])
+    # (within the range D2 rel is the end's own rotation: only the frames beyond it are redone)
+    D_endc = _clamp_relative(D2, D_end, limit)
+    g_c = Q.mul(D_endc, grot_T[C][:, None])
     under = [b in sk.chain(c) for b, c in zip(B, C)]
     for i in range(len(limbs)):
         if under[i]:
             for j in _chain_between(sk, B[i], C[i])[:-1]:
                 kin.set_global(j, Q.mul(D2[i], grot_T[j]))
     if all(under):
-        kin.set_globals(C, g_c)
+        kin.set_globals(C, g_c, g_B if all(sk.parents[c] == b for b, c in zip(B, C)) else None)
     else:
         for i in range(len(limbs)):
             if under[i]:
@@ -953,16 +1017,21 @@ NECK_LIMIT_DEG = 80.0     # the head from the chest
 FLOOR_TOLERANCE_M = 0.005  # a foot may touch 5 mm into the floor (the noise of a planted sensor) before it is lifted
 
 
-def _clamp_angle(q: np.ndarray, limit: float) -> np.ndarray:
-    """Rotations (..., F, 4) with their angle limited to `limit` radians (same
-    axis); limit broadcasts against (..., F)."""
-    ang = Q.angle(q)
+def _clamp_relative(D: np.ndarray, D_end: np.ndarray, limit) -> np.ndarray:
+    """The rotations (..., F, 4) whose turn from D (D^-1 D_end) is limited to
+    `limit` radians about the same axis: D_end itself where it is within the
+    limit, D times the shortened turn elsewhere (only those frames computed);
+    limit broadcasts against (..., F)."""
+    rel = Q.inv_mul(D, D_end)
+    ang = Q.angle(rel)
     over = ang > limit
     if not np.any(over):
-        return q
-    rv = Q.to_rotvec(q)
-    k = np.where(over, limit / np.maximum(ang, 1e-12), 1.0)
-    return np.where(over[..., None], Q.from_rotvec(rv * k[..., None]), q)
+        return D_end
+    idx = np.nonzero(over)
+    k = np.broadcast_to(limit, over.shape)[idx] / np.maximum(ang[idx], 1e-12)
+    out = D_end.copy()
+    out[idx] = Q.mul(D[idx], Q.from_rotvec(Q.to_rotvec(rel[idx]) * k[:, None]))
+    return out
 
 
 def _foot_points(character, side, gpos_T, grot_T) -> np.ndarray:
@@ -991,15 +1060,33 @@ def _keep_above_floor(g_foot, p_ankle, pts, grot_foot):
     lowest is below y = 0 the ankle rises by the difference.
     Returns the ankle targets and the fraction of frames lifted."""
     D = Q.mul(g_foot, Q.conj(grot_foot))
-    # the heights of all the points at once: row 1 of D's rotation matrix times each point
+    # the heights of all the points at once: row 1 of D's rotation matrix (as three
+    # contiguous rows) times each point, the lowest taken across the points' rows
     w, x, y, z = D[:, 0], D[:, 1], D[:, 2], D[:, 3]
-    row_y = np.stack([2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)], axis=-1)
-    low = p_ankle[:, 1] + np.min(row_y @ np.asarray(pts).T, axis=-1)
+    row_y = np.empty((3, len(D)))
+    tmp = np.empty(len(D))
+    for r, (a, b, c, d, sg) in enumerate(((x, y, w, z, 1.0), (x, x, z, z, 0.0), (y, z, w, x, -1.0))):
+        np.multiply(a, b, out=row_y[r])
+        np.multiply(c, d, out=tmp)
+        if sg > 0:                       # 2 (x y + w z)
+            row_y[r] += tmp
+            row_y[r] *= 2.0
+        elif sg < 0:                     # 2 (y z - w x)
+            row_y[r] -= tmp
+            row_y[r] *= 2.0
+        else:                            # 1 - 2 (x x + z z)
+            row_y[r] += tmp
+            row_y[r] *= -2.0
+            row_y[r] += 1.0
+    low = np.min(np.asarray(pts, dtype=float) @ row_y, axis=0)
+    low += p_ankle[:, 1]
     # the world floor is at 0 (the character's floor was moved there by the calibration)
-    lift = np.maximum(-low - FLOOR_TOLERANCE_M, 0.0)
+    lift = np.negative(low, out=low)
+    lift -= FLOOR_TOLERANCE_M
+    np.maximum(lift, 0.0, out=lift)
     out = p_ankle.copy()
     out[:, 1] += lift
-    return out, float(np.mean(lift > 0.002))
+    return out, float(np.count_nonzero(lift > 0.002) / len(lift))
 
 
 WRIST_SIGMA_DEG = (60.0, 40.0, 80.0)   # human ranges: pronation (twist about the forearm), deviation, flexion
@@ -1050,27 +1137,50 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
     for two_bone."""
     axis = target - base
     d = Q.norm(axis)
-    u = axis / np.maximum(d, 1e-12)[..., None]
-    a = Q.cross(u, np.array([0.0, 0.0, 1.0]))
-    a = np.where(Q.norm(a)[..., None] < 1e-6, Q.cross(u, np.array([1.0, 0.0, 0.0])), a)
+    u = Q.unscale(axis, np.maximum(d, 1e-12))
+    # the reference a = u x Z = (u_y, -u_x, 0), or u x X = (0, u_z, -u_y) for an arm along Z
+    a = np.zeros_like(u)
+    a[..., 0] = u[..., 1]
+    np.negative(u[..., 0], out=a[..., 1])
+    along = Q.norm(a) < 1e-6
+    if np.any(along):
+        a[along] = Q.cross(u[along], np.array([1.0, 0.0, 0.0]))
     a = _unit(a)
     b = Q.cross(u, a)
     # the limb bent towards a (phi = 0): the lower bone runs (de - L1 cos_a) u - L1 sin_a a
-    de, cos_a, sin_a, _ = ik.reach_geometry(d, L1, L2, soft, np.radians(25))
-    lower = (de - L1 * cos_a)[..., None] * u - (L1 * sin_a)[..., None] * a
-    D2_0 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], lower / L2[..., None], Q.cross(a, u), True)
+    de, cos_a, sin_a, _ = ik.reach_geometry(d, L1, L2, soft, np.radians(25), angle=False)
+    lower = Q.scale(u, de - L1 * cos_a)
+    lower -= Q.scale(a, L1 * sin_a)
+    lower /= L2[..., None]
+    # (a x u is -b exactly: the same two products, subtracted the other way)
+    D2_0 = ik.frame_rotation(dir2_T[:, None], hinge_T[:, None], lower, -b, True)
     W0 = Q.inv_mul(D2_0, D_end)
-    up = Q.rotate(Q.conj(D2_0), u)
-    P = Q.mul(np.concatenate([np.zeros(up.shape[:-1] + (1,)), up], axis=-1), W0)
-    axes = np.stack([dir2_T, hinge_T, _unit(np.cross(dir2_T, hinge_T))], axis=-2)   # (n, 3, 3), rows
+    up = Q.inv_rotate(D2_0, u)
+    # P = (0, up) * W0, of which only the vector part is used: the product's terms
+    # without the zero scalar's (the same sums, in the same order)
+    v0 = W0[..., 1:]
+    v1 = np.empty_like(up)
+    tmp = np.empty(up.shape[:-1])
+    w0 = W0[..., 0]
+    for i, (j, k) in enumerate(((1, 2), (2, 0), (0, 1))):    # (up w0 + up x v0)_i, as _MUL_TERMS adds it
+        np.multiply(up[..., i], w0, out=v1[..., i])
+        np.multiply(up[..., j], v0[..., k], out=tmp)
+        v1[..., i] += tmp
+        np.multiply(up[..., k], v0[..., j], out=tmp)
+        v1[..., i] -= tmp
+    axes = np.stack([dir2_T, hinge_T, _unit(Q.cross(dir2_T, hinge_T))], axis=-2)   # (n, 3, 3), rows
     inv_sig2 = 1.0 / np.radians(np.array(WRIST_SIGMA_DEG)) ** 2
-    v0, v1 = W0[..., 1:], P[..., 1:]
     A0, A1 = v0 @ np.swapaxes(axes, -1, -2), v1 @ np.swapaxes(axes, -1, -2)
     qa, qb, qg = (A0 * A0) @ inv_sig2, (A0 * A1) @ inv_sig2, (A1 * A1) @ inv_sig2
     na, nb, ng = Q.dot(v0, v0), Q.dot(v0, v1), Q.dot(v1, v1)
     # c^2 = (1 + cos phi)/2, s^2 = (1 - cos phi)/2, 2cs = -sin phi
-    coef = np.stack([0.5 * (qa + qg), 0.5 * (qa - qg), -qb,           # the weighted squared rotation vector
-                     0.5 * (na + ng), 0.5 * (na - ng), -nb])          # |v|^2 = sin^2(angle/2)
+    coef = np.empty((6,) + u.shape[:-1])
+    for i, (x, y, op) in enumerate(((qa, qg, np.add), (qa, qg, np.subtract), (na, ng, np.add),
+                                    (na, ng, np.subtract))):
+        op(x, y, out=coef[(0, 1, 3, 4)[i]])
+    coef[(0, 1, 3, 4), ] *= 0.5                     # the weighted squared rotation vector, |v|^2 = sin^2(angle/2)
+    np.negative(qb, out=coef[2])
+    np.negative(nb, out=coef[5])
     shift = np.zeros(u.shape[:-1])
     if box > 1 and u.shape[-2] > 1:
         # the reference's turn about u from frame to frame: the previous reference projected
@@ -1080,41 +1190,80 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
         turn = np.arctan2(-Q.dot(ap, b[..., 1:, :]), Q.dot(ap, a[..., 1:, :]))
         shift[..., 1:] = np.cumsum(turn, axis=-1)
         cs_, sn_ = np.cos(shift), np.sin(shift)
+        t1, t2 = np.empty_like(shift), np.empty_like(shift)
 
-        def turned(cf, sign):
-            """B cos(phi) + C sin(phi) as a function of phi + sign * shift (both pairs)."""
-            cf = cf.copy()
+        def turn_(cf, sign):
+            """B cos(phi) + C sin(phi) as a function of phi + sign * shift (both pairs), in
+            place: B cs - sign C sn and sign B sn + C cs (the same products and sums)."""
             for i in (1, 4):
-                B, Cc = cf[i].copy(), cf[i + 1].copy()
-                cf[i], cf[i + 1] = B * cs_ - sign * Cc * sn_, sign * B * sn_ + Cc * cs_
-            return cf
+                B, Cc = cf[i], cf[i + 1]
+                np.multiply(B, cs_, out=t1)
+                np.multiply(Cc, sn_, out=t2)
+                np.multiply(B, sn_, out=B)
+                np.multiply(Cc, cs_, out=Cc)
+                (np.add if sign > 0 else np.subtract)(Cc, B, out=Cc)
+                (np.subtract if sign > 0 else np.add)(t1, t2, out=B)
 
         # averaged as functions of psi = phi + shift, then back in each frame's own phi
         # (only differences of shift matter)
-        ct = turned(coef, 1.0)
+        turn_(coef, 1.0)
         for _ in range(3):
-            ct = _moving_mean_frames(ct, box)
-        coef = turned(ct, -1.0)
+            coef = _moving_mean_frames(coef, box)
+        turn_(coef, -1.0)
     psis = np.linspace(0, 2 * np.pi, K, endpoint=False)    # candidates in the frame's own phi
     ex = (slice(None),) + (None,) * shift.ndim
     cph, sph = np.cos(psis)[ex], np.sin(psis)[ex]
-    quad = coef[0] + coef[1] * cph + coef[2] * sph                      # (K, n, F)
+    # each candidate's cost, (K, n, F), with two scratch arrays (the same arithmetic as
+    # written out: quad = c0 + c1 cos + c2 sin, k = 2 arcsin(sv) / sv, cost = k^2 quad)
+    shp = (K,) + shift.shape
+    quad, tmp = np.empty(shp), np.empty(shp)
+    np.multiply(coef[1], cph, out=quad)
+    quad += coef[0]
+    np.multiply(coef[2], sph, out=tmp)
+    quad += tmp
     # the log map from the vector part: angle = 2 arcsin(|v|) (the sign of w does not matter here)
-    sv = np.sqrt(np.clip(coef[3] + coef[4] * cph + coef[5] * sph, 0.0, 1.0))
-    k_ = np.where(sv > 1e-9, 2.0 * np.arcsin(sv) / np.maximum(sv, 1e-9), 2.0)
-    costs = k_ * k_ * quad
+    sv = np.multiply(coef[4], cph)
+    sv += coef[3]
+    np.multiply(coef[5], sph, out=tmp)
+    sv += tmp
+    np.clip(sv, 0.0, 1.0, out=sv)
+    np.sqrt(sv, out=sv)
+    costs = np.arcsin(sv)
+    costs *= 2.0
+    tiny = sv <= 1e-9
+    np.maximum(sv, 1e-9, out=sv)
+    costs /= sv
+    costs[tiny] = 2.0
+    costs *= costs
+    costs *= quad
     if prior is not None:
         # a von Mises prior on the bend direction: -2 log p = -2 prior . direction (+ const)
         pa_, pb_ = Q.dot(prior, a), Q.dot(prior, b)
-        costs = costs - 2.0 * (cph * pa_ + sph * pb_)
-    k = np.argmin(costs, axis=0)[None]
-    c0 = np.take_along_axis(costs, k, 0)[0]
-    cm = np.take_along_axis(costs, (k - 1) % K, 0)[0]
-    cp = np.take_along_axis(costs, (k + 1) % K, 0)[0]
+        np.multiply(cph, pa_, out=quad)
+        np.multiply(sph, pb_, out=tmp)
+        quad += tmp
+        quad *= 2.0
+        costs -= quad
+    # the first least cost (np.argmin over K), a candidate at a time: (n, F) compares
+    # in the cache instead of a reduction along the strided first axis (a transposed copy)
+    k = np.zeros(shift.shape, dtype=np.intp)
+    c0 = costs[0].copy()
+    for j in range(1, K):
+        better = np.less(costs[j], c0)
+        np.copyto(c0, costs[j], where=better)
+        k[better] = j
+    # the neighbours' costs by flat index (candidate k of cell i is at k M + i)
+    M = c0.size
+    cell = np.arange(M).reshape(shift.shape)
+    flat = costs.reshape(-1)
+    cm = flat.take(np.where(k == 0, K - 1, k - 1) * M + cell)
+    cp = flat.take(np.where(k == K - 1, 0, k + 1) * M + cell)
     den = cm - 2 * c0 + cp
     off = np.where(den > 1e-12, 0.5 * (cm - cp) / np.where(den > 1e-12, den, 1.0), 0.0)
-    ph = psis[k[0]] + np.clip(off, -0.5, 0.5) * (2 * np.pi / K)
-    return np.cos(ph)[..., None] * a + np.sin(ph)[..., None] * b
+    ph = psis[k] + np.clip(off, -0.5, 0.5) * (2 * np.pi / K)
+    out = Q.scale(a, np.cos(ph))
+    out += Q.scale(b, np.sin(ph))
+    return out
 
 
 FOOT_DRIFT_S = 1.0   # a contact longer than this follows the ankle's moving mean over it (a standing foot shifts)
