@@ -234,26 +234,25 @@ def _rotate_components(q: np.ndarray, v: np.ndarray, _inverse: bool = False) -> 
     return out
 
 
-def scale(v: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """v * s[..., None]: vectors (..., k) times a number each (...), a
-    component at a time (numpy is slow at broadcasting over a short last
-    axis); the same products."""
+def _per_vector(op, v: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """op(v, s[..., None]) a component at a time (numpy is slow at
+    broadcasting over a short last axis); the same arithmetic."""
     s = np.asarray(s)
     shape = np.broadcast_shapes(v.shape, s.shape + (1,))
     out = np.empty(shape, dtype=np.result_type(v, s))
     for i in range(shape[-1]):
-        np.multiply(v[..., i if v.shape[-1] > 1 else 0], s, out=out[..., i])
+        op(v[..., i if v.shape[-1] > 1 else 0], s, out=out[..., i])
     return out
+
+
+def scale(v: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """v * s[..., None]: vectors (..., k) times a number each (...)."""
+    return _per_vector(np.multiply, v, s)
 
 
 def unscale(v: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """v / s[..., None], a component at a time (see scale); the same quotients."""
-    s = np.asarray(s)
-    shape = np.broadcast_shapes(v.shape, s.shape + (1,))
-    out = np.empty(shape, dtype=np.result_type(v, s))
-    for i in range(shape[-1]):
-        np.divide(v[..., i if v.shape[-1] > 1 else 0], s, out=out[..., i])
-    return out
+    """v / s[..., None]: vectors (..., k) over a number each (...)."""
+    return _per_vector(np.divide, v, s)
 
 
 def _rotate_const(q: np.ndarray, c: np.ndarray) -> np.ndarray:
