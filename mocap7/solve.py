@@ -1090,7 +1090,7 @@ def _keep_above_floor(g_foot, p_ankle, pts, grot_foot):
 
 
 WRIST_SIGMA_DEG = (60.0, 40.0, 80.0)   # human ranges: pronation (twist about the forearm), deviation, flexion
-SWIVEL_SAMPLES = 12
+SWIVEL_SAMPLES = 8    # candidates around the axis (refined by a parabola): 12 measured the same with the learned prior
 SWIVEL_SMOOTH_S = 0.067   # the time scale (about a Gaussian's sigma) over which the swivel's cost is averaged
 
 
