@@ -80,12 +80,6 @@ def _products(out: np.ndarray) -> np.ndarray:
     return out
 
 
-def _mirror(side) -> np.ndarray:
-    """(..., 3) per arm: 1 for a left arm, M for a right one (side (n,) or a scalar)."""
-    side = np.asarray(side, dtype=float)
-    return np.where(side[..., None] > 0, 1.0, MIRROR)
-
-
 def body_matrix(D_body: np.ndarray) -> np.ndarray:
     """The rotation matrices of D_body (F, 4), component-major (3, 3, F):
     R[i, j] is the row of m[:, i, j] over the frames, contiguous (the form
