@@ -54,18 +54,24 @@ def held_out(shared: str) -> set[str]:
 LIMBS = {"arm": ("chest", "upper_arm", "forearm", "hand"), "leg": ("hips", "upper_leg", "lower_leg", "foot")}
 
 
-def limb_samples(path: str, character, kind: str):
-    """Per side: phi (N, 44), target (N, 3), weight (N,) and what
-    prior_error_cm needs, of one clip's arms or legs."""
-    from mocap7 import bvh, quat as Q
-    from mocap7 import swivel_prior as SP
+def clip_joints(path: str):
+    """The clip's global joint rotations and positions (metres): fk of its motion."""
+    from mocap7 import bvh
     from mocap7.skeleton import fk_motion
+    m = bvh.load(path)
+    g, p = fk_motion(m)
+    return g, p * m.skeleton.units_m
+
+
+def limb_samples(joints, character, kind: str):
+    """Per side: phi (N, 44), target (N, 3), weight (N,) and what
+    prior_error_cm needs, of one clip's arms or legs; joints: clip_joints."""
+    from mocap7 import quat as Q
+    from mocap7 import swivel_prior as SP
     from mocap7.solve import BEND_MOTION, _tpose_m
 
-    m = bvh.load(path)
     grot_T, gpos_T = _tpose_m(character)
-    g, p = fk_motion(m)
-    p = p * m.skeleton.units_m
+    g, p = joints
     r = character.roles
     body, upper, lower, end = LIMBS[kind]
     D_b = Q.mul(g[:, r[body]], Q.conj(grot_T[r[body]]))
@@ -96,6 +102,7 @@ def prior_error_cm(W, samples) -> float:
     """Mean error (cm) of the middle joint put in the prior's direction (at its true distance off the axis)."""
     from mocap7 import quat as Q
     from mocap7 import swivel_prior as SP
+
     errs = []
     for s in samples:
         pr = SP.predict(W, s["phi"], s["D_b"], s["side"])
@@ -124,9 +131,10 @@ def main(argv=None) -> int:
     used = [f for f in files if _content(os.path.basename(f)[len("dataset-1_"):-len(".bvh")]) not in out_contents]
     left = [f for f in files if f not in used]
     coef, report, frames = {}, {}, {}
+    joints = {f: clip_joints(f) for f in files}          # each clip read once, for both kinds
     for kind in SP.KINDS:
-        fit_s = [x for f in used for x in limb_samples(f, ch, kind)]
-        test_s = [x for f in left for x in limb_samples(f, ch, kind)]
+        fit_s = [x for f in used for x in limb_samples(joints[f], ch, kind)]
+        test_s = [x for f in left for x in limb_samples(joints[f], ch, kind)]
         phi = np.concatenate([x["phi"] for x in fit_s])
         W = SP.fit(phi, np.concatenate([x["target"] for x in fit_s]), np.concatenate([x["weight"] for x in fit_s]))
         e_fit, e_test = prior_error_cm(W, fit_s), prior_error_cm(W, test_s)

@@ -135,13 +135,11 @@ def parse_window(spec: str, rate_hz: float, frames: int) -> tuple[int, int]:
     return fa, min(fb, frames)
 
 
-def moving_mean(x: np.ndarray, n: int) -> np.ndarray:
-    """Centred mean over n samples along axis 0, the ends repeated (as
-    scipy.ndimage.uniform_filter1d with mode "nearest"; odd n adds no lag)."""
-    left = n // 2
-    xp = np.concatenate([np.repeat(x[:1], left, axis=0), x, np.repeat(x[-1:], n - 1 - left, axis=0)])
-    c = np.concatenate([np.zeros_like(x[:1]), np.cumsum(xp, axis=0)])
-    return (c[n:] - c[:-n]) / n
+def moving_mean(x: np.ndarray, n: int, axis: int = 0) -> np.ndarray:
+    """Centred mean over n samples along `axis`, the ends repeated (odd n
+    adds no lag): scipy's uniform filter, one C pass."""
+    from scipy.ndimage import uniform_filter1d
+    return uniform_filter1d(x, n, axis=axis, mode="nearest")
 
 
 def _runs(mask: np.ndarray, min_len: float) -> list:

@@ -16,11 +16,6 @@ import numpy as np
 from . import quat as Q
 
 
-def _unit(v: np.ndarray, eps: float = 1e-12) -> np.ndarray:
-    v = np.asarray(v)
-    return Q.unscale(v, np.maximum(Q.norm(v), eps))
-
-
 def soft_reach(d: np.ndarray, d_max: np.ndarray, soft: float) -> np.ndarray:
     """Map a base-to-target distance to a reachable one without a kink.
 

@@ -37,7 +37,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.ndimage import uniform_filter1d
 
 from . import calibrate as C
 from . import clean as CL
@@ -1101,12 +1100,6 @@ def _swivel_box(rate_hz: float) -> int:
     return max(1, w | 1)
 
 
-def _moving_mean_frames(x, n):
-    """calibrate.moving_mean along the last axis (frames), in one C pass
-    (scipy's uniform filter, the ends repeated)."""
-    return uniform_filter1d(x, n, axis=-1, mode="nearest")
-
-
 def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft, K=SWIVEL_SAMPLES, box=1,
                      prior=None):
     """The elbow's swivel that makes the wrist's rotation the most probable.
@@ -1208,7 +1201,7 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
         # (only differences of shift matter)
         turn_(coef, 1.0)
         for _ in range(3):
-            coef = _moving_mean_frames(coef, box)
+            coef = C.moving_mean(coef, box, axis=-1)
         turn_(coef, -1.0)
     psis = np.linspace(0, 2 * np.pi, K, endpoint=False)    # candidates in the frame's own phi
     ex = (slice(None),) + (None,) * shift.ndim
@@ -1325,8 +1318,8 @@ def _foot_lock(p_ankle, rate_hz, inplace=False):
         upd = ramp > wgt[lo:hi]
         anchor[lo:hi][upd] = m[upd]
         wgt[lo:hi] = np.maximum(wgt[lo:hi], ramp)
-    # pin only the horizontal motion fully; keep vertical from the sensor but never below the contact level
-    # (the blend only where a contact weighs: elsewhere it is the sensor's position itself)
+    # the target blends to the anchor (all three coordinates; the floor lift comes later, per
+    # block), only where a contact weighs: elsewhere it is the sensor's position itself
     on = np.flatnonzero(wgt)
     w_on = wgt[on, None]
     out[on] = out[on] * (1 - w_on) + anchor[on] * w_on
