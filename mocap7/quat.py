@@ -10,12 +10,47 @@ scalar first; BVH: Euler degrees) are converted at the edges only, with
 `from_xyzw` / `to_xyzw` / `from_euler` / `to_euler`.
 Functions broadcast over leading axes and trust their input (unit
 quaternions where a rotation is meant).
+
+Layout: the arrays made here are component-major (`_empty`): an (F, 4)
+result is the transposed view of a (4, F) block, so each component's
+frames are contiguous and the component-at-a-time arithmetic below reads
+and writes whole rows (numpy is about twice as fast on contiguous rows as
+on every fourth number). Values and shapes are those of any (..., 4)
+array; only the strides differ.
 """
 from __future__ import annotations
 
 import numpy as np
 
 IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def _empty(shape) -> np.ndarray:
+    """An uninitialised float array of `shape` (..., F, k), component-major:
+    memory (..., k, F), seen through swapped last axes (a (k,) shape is
+    plain)."""
+    shape = tuple(shape)
+    if len(shape) < 2:
+        return np.empty(shape)
+    return np.empty(shape[:-2] + shape[-1:] + shape[-2:-1]).swapaxes(-1, -2)
+
+
+def stack(arrays) -> np.ndarray:
+    """np.stack(arrays) of equal-shape (F, k) arrays, component-major (n, F, k)."""
+    arrays = list(arrays)
+    out = _empty((len(arrays),) + np.shape(arrays[0]))
+    for i, x in enumerate(arrays):
+        out[i] = x
+    return out
+
+
+def _matmul(a: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """a @ m for rows a (..., F, k) and matrices m (k, k') or (..., k, k')
+    (one per leading index), the result component-major: the product is
+    taken as m^T a^T, whose (..., k', F) result is contiguous."""
+    if a.ndim < 2:
+        return a @ m
+    return np.matmul(np.swapaxes(m, -1, -2), np.swapaxes(a, -1, -2)).swapaxes(-1, -2)
 
 
 def identity(shape=()) -> np.ndarray:
@@ -69,13 +104,13 @@ def mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     leading index: (n, F, 4) with (n, 1, 4)) is a single matrix product
     (..., 4) @ (4, 4), the common case in the IK."""
     if b.ndim == 1 and a.ndim > 1:
-        return a @ _right_matrix(b)
+        return _matmul(a, _right_matrix(b))
     if a.ndim == 1 and b.ndim > 1:
-        return b @ _left_matrix(a)
+        return _matmul(b, _left_matrix(a))
     if _one_per_row(a, b):
-        return a @ _right_matrix(b[..., 0, :])
+        return _matmul(a, _right_matrix(b[..., 0, :]))
     if _one_per_row(b, a):
-        return b @ _left_matrix(a[..., 0, :])
+        return _matmul(b, _left_matrix(a[..., 0, :]))
     return _product(a, b, _MUL_TERMS)
 
 
@@ -97,7 +132,7 @@ def _product(a, b, terms):
     right), with two scratch arrays reused: the arithmetic of the written-out
     expressions, fewer temporaries."""
     shape = np.broadcast_shapes(a.shape, b.shape)
-    out = np.empty(shape)
+    out = _empty(shape)
     acc = np.empty(shape[:-1])
     tmp = np.empty(shape[:-1])
     for i, row in enumerate(terms):
@@ -114,7 +149,7 @@ def _product(a, b, terms):
 def cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Cross product over the last axis (..., 3), faster than np.cross on big arrays."""
     shape = np.broadcast_shapes(u.shape, v.shape)
-    out = np.empty(shape)
+    out = _empty(shape)
     acc = np.empty(shape[:-1])
     tmp = np.empty(shape[:-1])
     for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):       # out_i = u_j v_k - u_k v_j
@@ -171,14 +206,14 @@ def _cross_matrix(c: np.ndarray) -> np.ndarray:
 def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate vectors v (..., 3) by unit quaternions q (..., 4)."""
     if q.ndim == 1 and v.ndim > 1:
-        return v @ to_matrix(q).T
+        return _matmul(v, to_matrix(q).T)
     if _one_per_row(v, q):
-        return v @ np.swapaxes(to_matrix(q[..., 0, :]), -1, -2)
+        return _matmul(v, np.swapaxes(to_matrix(q[..., 0, :]), -1, -2))
     if v.ndim == 1 and q.ndim > 1:
         return _rotate_const(q, v)
     if _one_per_row(q, v) and q.ndim == 3:
         # one vector per leading index (n, 1, 3) for (n, F, 4) rotations: a row at a time
-        out = np.empty(np.broadcast_shapes(q.shape[:-1], v.shape[:-1]) + (3,))
+        out = _empty(np.broadcast_shapes(q.shape[:-1], v.shape[:-1]) + (3,))
         for i in range(q.shape[0]):
             out[i] = _rotate_const(q[i], v[i if v.shape[0] > 1 else 0, 0])
         return out
@@ -186,7 +221,7 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
         # one vector c for many rotations: u x c is the matrix product u @ K(c)
         c = v[..., 0, :]
         u = q[..., 1:]
-        t = u @ (2.0 * _cross_matrix(c))
+        t = _matmul(u, 2.0 * _cross_matrix(c))
         out = cross(u, t)
         out += v
         out += q[..., :1] * t
@@ -213,7 +248,7 @@ def _rotate_components(q: np.ndarray, v: np.ndarray, _inverse: bool = False) -> 
     vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
     t = np.empty((3,) + sh)
     tmp, acc = np.empty(sh), np.empty(sh)
-    out = np.empty(sh + (3,))
+    out = _empty(sh + (3,))
     for i, (p1, s1, p2, s2) in enumerate(((y, vz, z, vy), (z, vx, x, vz), (x, vy, y, vx))):
         np.multiply(p1, s1, out=t[i])
         np.multiply(p2, s2, out=tmp)
@@ -239,7 +274,7 @@ def _per_vector(op, v: np.ndarray, s: np.ndarray) -> np.ndarray:
     broadcasting over a short last axis); the same arithmetic."""
     s = np.asarray(s)
     shape = np.broadcast_shapes(v.shape, s.shape + (1,))
-    out = np.empty(shape, dtype=np.result_type(v, s))
+    out = _empty(shape) if np.result_type(v, s) == np.float64 else np.empty(shape, dtype=np.result_type(v, s))
     for i in range(shape[-1]):
         op(v[..., i if v.shape[-1] > 1 else 0], s, out=out[..., i])
     return out
@@ -261,7 +296,7 @@ def _rotate_const(q: np.ndarray, c: np.ndarray) -> np.ndarray:
     cx, cy, cz = (float(e) for e in c)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     sh = q.shape[:-1]
-    out = np.empty(sh + (3,))
+    out = _empty(sh + (3,))
     tmp, acc = np.empty(sh), np.empty(sh)
     t = np.empty((3,) + sh)
     for i, (p1, s1, p2, s2) in enumerate(((y, 2.0 * cz, z, 2.0 * cy), (z, 2.0 * cx, x, 2.0 * cz),
@@ -338,7 +373,7 @@ def from_frame(x: np.ndarray, y: np.ndarray, orthonormal: bool = False) -> np.nd
     m00, m10, m20 = x[..., 0], x[..., 1], x[..., 2]
     m01, m11, m21 = y[..., 0], y[..., 1], y[..., 2]
     m02, m12, m22 = z[..., 0], z[..., 1], z[..., 2]
-    q = np.empty(x.shape[:-1] + (4,))
+    q = _empty(x.shape[:-1] + (4,))
     # 1 +- m00 +- m11 +- m22 (summed left to right) straight into the components
     for i, (s0, s1, s2) in enumerate(((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))):
         qi = q[..., i]
@@ -369,7 +404,7 @@ def from_rotvec(rv: np.ndarray) -> np.ndarray:
     ang = norm(rv)
     half = 0.5 * ang
     s = np.where(ang > 1e-12, np.sin(half) / np.where(ang > 1e-12, ang, 1.0), 0.5 - ang * ang / 48.0)
-    out = np.empty(rv.shape[:-1] + (4,))
+    out = _empty(rv.shape[:-1] + (4,))
     out[..., 0] = np.cos(half)
     for i in range(3):
         np.multiply(rv[..., i], s, out=out[..., i + 1])
@@ -403,7 +438,7 @@ def between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     v = unscale(v, norm(v))
     c = dot(u, v)
     axis = cross(u, v)
-    q = np.empty(np.broadcast_shapes(c.shape + (4,), axis.shape[:-1] + (4,)))
+    q = _empty(np.broadcast_shapes(c.shape + (4,), axis.shape[:-1] + (4,)))
     q[..., 0] = 1.0 + c
     q[..., 1:] = axis
     # opposite vectors: rotate pi about any axis perpendicular to u

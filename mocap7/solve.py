@@ -475,7 +475,7 @@ def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep, 
         # the ankle: sensor - (sensor * mount^-1) offset = sensor - sensor (mount^-1 offset)
         k = sites.index(f"{side}_foot")
         c = Q.rotate(Q.conj(np.asarray(cal.mount_rot[k], dtype=float)), np.asarray(cal.mount_off[k], dtype=float))
-        p_ankle = np.empty((wpos.shape[0], 3))
+        p_ankle = Q._empty((wpos.shape[0], 3))
         for a in range(0, wpos.shape[0], TAKE_CHUNK):      # in chunks that stay in the cache
             b = a + TAKE_CHUNK
             p_ankle[a:b] = (wpos[a:b, k] - Q.rotate(wquat[a:b, k], c)) / r_leg
@@ -728,7 +728,7 @@ class _Kin:
                 self.set_global(j, gj)
             return
         if parents_g is None:
-            parents_g = np.stack([self.glob(p) for p in par])
+            parents_g = Q.stack([self.glob(p) for p in par])
         loc = Q.inv_mul(parents_g, g)
         for i, j in enumerate(joints):
             self.L[j] = loc[i]
@@ -743,7 +743,9 @@ class _Kin:
             for j, gj in zip(chain, g):
                 self.set_global(j, gj)
             return
-        prev = np.concatenate([self.glob(p)[None], g[:-1]])
+        prev = np.empty_like(g)
+        prev[0] = self.glob(p)
+        prev[1:] = g[:-1]
         loc = Q.inv_mul(prev, g)
         self._drop(chain[0])
         for i, j in enumerate(chain):
@@ -826,7 +828,7 @@ def _scaled_rotvecs(rv: np.ndarray, w: np.ndarray) -> np.ndarray:
     rotation made from (F,) rows (cos and sin of the half angles, the
     vector part rv times w sin(h) / (w |rv|))."""
     ang = Q.norm(rv)
-    out = np.empty(w.shape + rv.shape[:-1] + (4,))
+    out = Q._empty(w.shape + rv.shape[:-1] + (4,))
     for i, wi in enumerate(w.tolist()):
         a = ang * wi
         h = 0.5 * a
@@ -863,7 +865,7 @@ def _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_chest, sg
     hy = 0.5 * np.minimum(prot, np.radians(25))
     cz, sz = np.cos(hz), np.sin(hz) * sgn
     cy, sy = np.cos(hy), np.sin(hy) * -sgn
-    q = np.empty(hz.shape + (4,))
+    q = Q._empty(hz.shape + (4,))
     for i, (a, b) in enumerate(((cy, cz), (sy, sz), (sy, cz), (cy, sz))):
         np.multiply(a, b, out=q[:, i])
     Dl = Q.mul(D_chest, q)
@@ -899,15 +901,15 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
     B = [l["b"] for l in limbs]
     C = [l["c"] for l in limbs]
     kinds = [l["kind"] for l in limbs]
-    base = np.stack([P[:, a] for a in A])                          # (n, F, 3)
-    target = np.stack([l["target"] for l in limbs])
+    base = Q.stack([P[:, a] for a in A])                          # (n, F, 3)
+    target = Q.stack([l["target"] for l in limbs])
     L1 = np.linalg.norm(gpos_T[B] - gpos_T[A], axis=-1)[:, None]   # (n, 1)
     soft = np.array([[l["soft"]] for l in limbs])                   # (n, 1)
     L2 = np.linalg.norm(gpos_T[C] - gpos_T[B], axis=-1)[:, None]
     dir1_T = _unit(gpos_T[B] - gpos_T[A])                          # (n, 3)
     dir2_T = _unit(gpos_T[C] - gpos_T[B])
     hinge_T = _unit(Q.cross(dir1_T, np.array([BEND_MOTION[k] for k in kinds])))
-    D_end = Q.mul(np.stack([l["g_end"] for l in limbs]), Q.conj(grot_T[C])[:, None])
+    D_end = Q.mul(Q.stack([l["g_end"] for l in limbs]), Q.conj(grot_T[C])[:, None])
     u = _unit(target - base)
     # the limb bends in the plane whose normal is the end sensor's hinge axis (made in _sensor_targets)
     sw = [i for i, l in enumerate(limbs) if l["kind"] == "arm" and l["swivel"] == "wrist"]
@@ -915,7 +917,7 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
     i_sw, i_nv = _rows(sw), _rows(nv)
     bend_n = np.empty_like(u)
     if nv:
-        bend_n[i_nv] = Q.cross(u[i_nv], np.stack([limbs[i]["normal_end"] for i in nv]))
+        bend_n[i_nv] = Q.cross(u[i_nv], Q.stack([limbs[i]["normal_end"] for i in nv]))
     if sw:
         prior = None
         wp = np.array([limbs[i]["prior_weight"] for i in sw], dtype=float)
@@ -934,7 +936,7 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
     # once for the weight and the unit)
     ln = Q.norm(bend_n)
     w = np.clip(ln / 0.4, 0.0, 1.0)
-    pole = Q.rotate(np.stack([l["D_body"] for l in limbs]),
+    pole = Q.rotate(Q.stack([l["D_body"] for l in limbs]),
                     np.array([POLE[k] for k in kinds])[:, None])
     pole -= Q.scale(u, Q.dot(pole, u))
     bend = Q.scale(Q.unscale(bend_n, np.maximum(ln, 1e-12)), w)
@@ -1028,7 +1030,7 @@ def _clamp_relative(D: np.ndarray, D_end: np.ndarray, limit) -> np.ndarray:
         return D_end
     idx = np.nonzero(over)
     k = np.broadcast_to(limit, over.shape)[idx] / np.maximum(ang[idx], 1e-12)
-    out = D_end.copy()
+    out = D_end.copy(order="K")
     out[idx] = Q.mul(D[idx], Q.from_rotvec(Q.to_rotvec(rel[idx]) * k[:, None]))
     return out
 
@@ -1083,7 +1085,7 @@ def _keep_above_floor(g_foot, p_ankle, pts, grot_foot):
     lift = np.negative(low, out=low)
     lift -= FLOOR_TOLERANCE_M
     np.maximum(lift, 0.0, out=lift)
-    out = p_ankle.copy()
+    out = p_ankle.copy(order="K")
     out[:, 1] += lift
     return out, float(np.count_nonzero(lift > 0.002) / len(lift))
 

@@ -70,3 +70,39 @@ def test_slerp_unroll_rotvec():
     assert np.allclose(Q.to_rotvec(Q.from_rotvec(rv)), rv)
     back = Q.from_rotvec(Q.to_rotvec(a))
     assert np.allclose(np.abs(np.sum(back * a, -1)), 1)
+
+
+def _component_major(x):
+    """x (..., F, k) laid out as (..., k, F) in memory."""
+    return np.ascontiguousarray(np.swapaxes(x, -1, -2)).swapaxes(-1, -2)
+
+
+def test_results_are_component_major_and_layout_free():
+    # every path of mul / rotate / cross gives the same numbers whichever way its
+    # input is laid out, and its result is component-major (rows contiguous per
+    # component: what the component-at-a-time arithmetic reads fastest)
+    a, b = Q.normalize(rng.normal(size=(2, 3, 40, 4)))
+    v = rng.normal(size=(3, 40, 3))
+    c4, c3 = Q.normalize(rng.normal(size=4)), rng.normal(size=3)
+    cases = {
+        "mul": lambda x, y, w: Q.mul(x, y),
+        "mul const": lambda x, y, w: Q.mul(x, c4),
+        "const mul": lambda x, y, w: Q.mul(c4, x),
+        "mul one per row": lambda x, y, w: Q.mul(x, y[:, :1]),
+        "inv_mul": lambda x, y, w: Q.inv_mul(x, y),
+        "rotate": lambda x, y, w: Q.rotate(x, w),
+        "rotate const": lambda x, y, w: Q.rotate(x, c3),
+        "const rotate": lambda x, y, w: Q.rotate(c4, w),
+        "inv_rotate": lambda x, y, w: Q.inv_rotate(x, w),
+        "cross": lambda x, y, w: Q.cross(w, w[[1, 2, 0]]),
+        "scale": lambda x, y, w: Q.scale(w, x[..., 0]),
+        "from_frame": lambda x, y, w: Q.from_frame(w, w[[1, 2, 0]]),
+    }
+    for name, f in cases.items():
+        plain = f(a, b, v)
+        cm = f(_component_major(a), _component_major(b), _component_major(v))
+        assert np.allclose(plain, cm, rtol=0, atol=1e-15), name
+        for r in (plain, cm):
+            assert r.strides[-2] == 8 and r.strides[-1] == 8 * r.shape[-2], (name, r.strides)
+    s = Q.stack([v[0], _component_major(v[1])])
+    assert np.array_equal(s, v[:2]) and s.strides[-2:] == (8, 8 * 40)
