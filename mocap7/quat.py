@@ -12,11 +12,12 @@ Functions broadcast over leading axes and trust their input (unit
 quaternions where a rotation is meant).
 
 Layout: the arrays made here are component-major (`_empty`): an (F, 4)
-result is the transposed view of a (4, F) block, so each component's
-frames are contiguous and the component-at-a-time arithmetic below reads
-and writes whole rows (numpy is about twice as fast on contiguous rows as
-on every fourth number). Values and shapes are those of any (..., 4)
-array; only the strides differ.
+result is the transposed view of a (4, F) block (an (n, F, 4) one of a
+(4, n, F) block), so each component's values are contiguous and the
+component-at-a-time arithmetic below reads and writes whole rows (numpy
+is about twice as fast on contiguous rows as on every fourth number).
+Values and shapes are those of any (..., 4) array; only the strides
+differ.
 """
 from __future__ import annotations
 
@@ -26,13 +27,13 @@ IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 
 
 def _empty(shape) -> np.ndarray:
-    """An uninitialised float array of `shape` (..., F, k), component-major:
-    memory (..., k, F), seen through swapped last axes (a (k,) shape is
-    plain)."""
+    """An uninitialised float array of `shape` (..., k), component-major:
+    memory (k, ...), seen with the component axis moved last (a (k,) shape
+    is plain)."""
     shape = tuple(shape)
     if len(shape) < 2:
         return np.empty(shape)
-    return np.empty(shape[:-2] + shape[-1:] + shape[-2:-1]).swapaxes(-1, -2)
+    return np.moveaxis(np.empty(shape[-1:] + shape[:-1]), 0, -1)
 
 
 def stack(arrays) -> np.ndarray:
@@ -45,11 +46,16 @@ def stack(arrays) -> np.ndarray:
 
 
 def _matmul(a: np.ndarray, m: np.ndarray) -> np.ndarray:
-    """a @ m for rows a (..., F, k) and matrices m (k, k') or (..., k, k')
-    (one per leading index), the result component-major: the product is
-    taken as m^T a^T, whose (..., k', F) result is contiguous."""
+    """a @ m for rows a (..., k) and one matrix m (k, k'), or one per leading
+    index (..., k, k') for a (..., F, k); the result component-major: the
+    product is taken as m^T a^T, whose (k', ...) (or (..., k', F)) result
+    is contiguous."""
     if a.ndim < 2:
         return a @ m
+    if m.ndim == 2:
+        lead = a.shape[:-1]
+        r = m.T @ np.moveaxis(a, -1, 0).reshape(a.shape[-1], -1)
+        return np.moveaxis(r.reshape(m.shape[-1:] + lead), 0, -1)
     return np.matmul(np.swapaxes(m, -1, -2), np.swapaxes(a, -1, -2)).swapaxes(-1, -2)
 
 

@@ -103,6 +103,6 @@ def test_results_are_component_major_and_layout_free():
         cm = f(_component_major(a), _component_major(b), _component_major(v))
         assert np.allclose(plain, cm, rtol=0, atol=1e-15), name
         for r in (plain, cm):
-            assert r.strides[-2] == 8 and r.strides[-1] == 8 * r.shape[-2], (name, r.strides)
+            assert r.strides[-2] == 8 and r.strides[-1] >= 8 * r.shape[-2], (name, r.strides)
     s = Q.stack([v[0], _component_major(v[1])])
-    assert np.array_equal(s, v[:2]) and s.strides[-2:] == (8, 8 * 40)
+    assert np.array_equal(s, v[:2]) and s.strides == (8 * 40, 8, 8 * 80)
