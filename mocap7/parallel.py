@@ -6,8 +6,9 @@ A long take's IK is the same computation on independent blocks of frames.
 values) and they write their results straight into arrays made with
 `shared_empty` (anonymous shared memory: no copies back). With one worker, or
 where forking is unsafe (not the main thread, a daemonic process, no fork on
-the platform), everything runs here, in order; a fork that fails (no process
-to spare) leaves its share to this process.
+the platform), everything runs here, in order. The blocks are taken from a
+queue as each process is ready for more; a fork that fails (no process to
+spare) leaves its share to the others.
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import mmap
 import multiprocessing
 import os
 import pickle
+import sys
 import threading
 import traceback
 
@@ -60,11 +62,31 @@ class WorkerError(RuntimeError):
     Errors that pickle (the domain errors) are raised as themselves."""
 
 
+MAX_TICKETS = 8192   # 4-byte tickets in the queue pipe: 32 KB, within any pipe's buffer
+
+
+def _tickets_left(fd: int) -> int | None:
+    """Bytes still unread in the pipe fd (None where the platform cannot say)."""
+    try:
+        import fcntl
+        import termios
+        buf = bytearray(4)
+        fcntl.ioctl(fd, termios.FIONREAD, buf)
+        return int.from_bytes(buf, sys.byteorder)
+    except (ImportError, OSError, AttributeError):
+        return None
+
+
 def run_blocks(fn, blocks: list, workers: int, progress=None) -> list:
     """fn(block) for every block, in `workers` processes; returns the results
     in block order. fn's results must pickle (keep them small: big outputs go
     into shared_empty arrays). progress(fraction) is called here as blocks
-    of this process finish."""
+    are taken (by any process).
+
+    The blocks are handed out as they are asked for: each process takes the
+    next ticket (the next few blocks) from a pipe written whole before the
+    forks, so a process slowed by anything (another program on its core, a
+    slower block) takes fewer and all end together."""
     workers = max(1, min(int(workers), len(blocks)))
     if workers == 1 or not can_fork():
         out = []
@@ -73,29 +95,50 @@ def run_blocks(fn, blocks: list, workers: int, progress=None) -> list:
             if progress is not None:
                 progress((i + 1) / len(blocks))
         return out
-    # interleaved shares: block i goes to process i % workers (this one is 0)
-    shares = [list(range(w, len(blocks), workers)) for w in range(workers)]
+    # ticket t: blocks t*per .. (t+1)*per - 1, as 4-byte integers in a pipe (a read of 4 bytes
+    # by any one process takes one whole ticket: reads of a pipe are serialised)
+    per = -(-len(blocks) // MAX_TICKETS)
+    n_tickets = -(-len(blocks) // per)
+    r_q, w_q = os.pipe()
+    try:
+        os.write(w_q, b"".join(t.to_bytes(4, sys.byteorder) for t in range(n_tickets)))
+    finally:
+        os.close(w_q)                              # no writer left: an empty queue reads as the end
     parent = os.getpid()
 
-    def child_run(i):
-        if os.getppid() != parent:                 # the parent is gone (killed): stop at once
+    def take():
+        """The blocks of the next ticket ([] when the queue is empty)."""
+        if os.getppid() != parent and os.getpid() != parent:   # the parent is gone (killed): stop
             os._exit(1)
-        return fn(blocks[i])
+        b = os.read(r_q, 4)
+        if len(b) < 4:
+            return []
+        t = int.from_bytes(b, sys.byteorder)
+        return list(range(t * per, min(len(blocks), (t + 1) * per)))
+
+    def report_progress():
+        left = _tickets_left(r_q)
+        if progress is not None and left is not None:
+            progress(min(1.0, max(0.0, (n_tickets - left // 4 - (workers - 1)) / n_tickets)))
 
     children = []
-    mine = list(shares[0])
-    for w in range(1, workers):
+    for _ in range(1, workers):
         try:
             r, wfd = os.pipe()
             pid = os.fork()
-        except OSError:                            # no process to spare: its share runs here
-            mine += shares[w]
+        except OSError:                            # no process to spare: its share runs in the others
             continue
-        if pid == 0:                               # the child: its share, then the results on the pipe
+        if pid == 0:                               # the child: tickets until none is left, then the results
             os.close(r)
             code = 0
             try:
-                payload = pickle.dumps(("ok", [(i, child_run(i)) for i in shares[w]]))
+                done = []
+                while True:
+                    idx = take()
+                    if not idx:
+                        break
+                    done += [(i, fn(blocks[i])) for i in idx]
+                payload = pickle.dumps(("ok", done))
             except BaseException as e:             # noqa: BLE001 - reported to the parent
                 code = 1
                 try:
@@ -110,12 +153,18 @@ def run_blocks(fn, blocks: list, workers: int, progress=None) -> list:
     results: dict = {}
     error = None
     try:
-        for n, i in enumerate(mine):
-            results[i] = fn(blocks[i])
-            if progress is not None:
-                progress((n + 1) / len(mine))      # the workers keep about the same pace
+        while True:
+            idx = take()
+            if not idx:
+                break
+            for i in idx:
+                results[i] = fn(blocks[i])
+            report_progress()
     except BaseException as e:                     # noqa: BLE001 - children are reaped first
         error = e
+        while len(os.read(r_q, 65536)):            # the queue emptied: the children stop at their next ticket
+            pass
+    os.close(r_q)
     for pid, r in children:
         with os.fdopen(r, "rb") as f:
             data = f.read()
@@ -131,4 +180,8 @@ def run_blocks(fn, blocks: list, workers: int, progress=None) -> list:
                 error = WorkerError(tb.splitlines()[-1] if tb else "a worker process failed")
     if error is not None:
         raise error
+    if len(results) != len(blocks):                # (a child that died between tickets)
+        raise WorkerError("a worker process died")
+    if progress is not None:
+        progress(1.0)
     return [results[i] for i in range(len(blocks))]

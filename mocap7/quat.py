@@ -31,9 +31,16 @@ def _empty(shape) -> np.ndarray:
     memory (k, ...), seen with the component axis moved last (a (k,) shape
     is plain)."""
     shape = tuple(shape)
-    if len(shape) < 2:
+    n = len(shape)
+    if n < 2:
         return np.empty(shape)
-    return np.moveaxis(np.empty(shape[-1:] + shape[:-1]), 0, -1)
+    # (transpose with the axes spelled out: np.moveaxis costs ~10 us a call)
+    return np.empty(shape[-1:] + shape[:-1]).transpose(_LAST_FIRST[n] if n < 8 else tuple(range(1, n)) + (0,))
+
+
+# the axes that move the first axis last, by number of dimensions (and back)
+_LAST_FIRST = {n: tuple(range(1, n)) + (0,) for n in range(2, 8)}
+_FIRST_LAST = {n: (n - 1,) + tuple(range(n - 1)) for n in range(2, 8)}
 
 
 def stack(arrays) -> np.ndarray:
@@ -54,8 +61,9 @@ def _matmul(a: np.ndarray, m: np.ndarray) -> np.ndarray:
         return a @ m
     if m.ndim == 2:
         lead = a.shape[:-1]
-        r = m.T @ np.moveaxis(a, -1, 0).reshape(a.shape[-1], -1)
-        return np.moveaxis(r.reshape(m.shape[-1:] + lead), 0, -1)
+        at = a.T if a.ndim == 2 else a.transpose(_FIRST_LAST[a.ndim] if a.ndim < 8 else np.roll(range(a.ndim), 1))
+        r = (m.T @ at.reshape(a.shape[-1], -1)).reshape(m.shape[-1:] + lead)
+        return r.T if r.ndim == 2 else r.transpose(_LAST_FIRST[r.ndim] if r.ndim < 8 else tuple(range(1, r.ndim)) + (0,))
     return np.matmul(np.swapaxes(m, -1, -2), np.swapaxes(a, -1, -2)).swapaxes(-1, -2)
 
 

@@ -796,9 +796,14 @@ def _bend_chain(sk, top, bottom, D_top, D_bottom, grot_T, gpos_T, kin, target, i
     cum = np.cumsum(seg) / total  # at each chain joint's position
     w = np.array([1.0 if j == bottom or i + 1 >= len(cum) else 0.5 * (cum[i] + cum[i + 1])
                   for i, j in enumerate(chain)])
-    # slerp(D_top, D_bottom, w) for all joints at once: D_top exp(w log(D_top^-1 D_bottom))
-    rv = Q.to_rotvec(Q.inv_mul(D_top, D_bottom))
-    D = Q.mul(D_top, _scaled_rotvecs(rv, w))
+    # slerp(D_top, D_bottom, w) for all joints at once: D_top exp(w log(D_top^-1 D_bottom));
+    # the bottom joint (w = 1) is D_bottom itself
+    D = Q._empty((len(chain),) + D_bottom.shape)
+    mid = np.flatnonzero(w != 1.0)
+    if len(mid):
+        rv = Q.to_rotvec(Q.inv_mul(D_top, D_bottom))
+        D[mid] = Q.mul(D_top, _scaled_rotvecs(rv, w[mid]))
+    D[w == 1.0] = D_bottom
     g = Q.mul(D, grot_T[chain][:, None])                   # the chain's globals (m, F, 4)
     if target is not None and len(chain) >= 2:
         # swing: rotate the joints above `bottom` about the first chain joint so bottom hits

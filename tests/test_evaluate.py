@@ -98,8 +98,10 @@ def test_fit_yaw_translation_recovers_a_known_transform():
 def test_truth_against_itself_is_exactly_zero(clip):
     r = evaluate(clip, clip, from_s=1.0)
     for k in ("mpjpe_cm", "root_mpjpe_cm", "elbow_cm", "knee_cm", "arms_cm", "legs_cm", "p95_cm",
-              "mpsae_deg", "rot_err_deg", "calib_mpjpe_cm"):
+              "mpsae_deg", "calib_mpjpe_cm"):
         assert r[k] == 0.0, k
+    # the fitted alignment is the identity to round-off, and rotations compose through it
+    assert r["rot_err_deg"] == pytest.approx(0.0, abs=1e-9)
     assert r["lag_frames"] == 0
     assert r["jitter"] == pytest.approx(r["jitter_truth"], rel=1e-12) and r["jitter_ratio"] == pytest.approx(1.0, rel=1e-12)
     assert r["frames_solved"] == r["frames_truth"] == 150

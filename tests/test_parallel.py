@@ -23,28 +23,53 @@ def test_children_write_into_shared_arrays_seen_by_the_parent():
 
 
 def test_a_failing_block_in_a_child_is_its_own_error_not_a_hang():
+    import os
+    import time
+
     from mocap7.errors import DataError
+    parent = os.getpid()
 
     def fn(i):
-        if i == 1:                                          # block 1 runs in the child (interleaved shares)
-            raise DataError("bad block 1")
+        if os.getpid() != parent:                           # whichever block a child takes first
+            raise DataError(f"bad block {i}")
+        time.sleep(0.01)                                    # (the parent leaves the child some)
         return i
 
-    with pytest.raises(DataError, match="bad block 1"):     # a domain error stays one (a clear line, its exit code)
-        parallel.run_blocks(fn, [0, 1, 2, 3], workers=2)
+    with pytest.raises(DataError, match="bad block"):       # a domain error stays one (a clear line, its exit code)
+        parallel.run_blocks(fn, list(range(40)), workers=2)
 
 
 def test_a_worker_killed_by_a_signal_is_an_error():
     import os
     import signal
+    import time
+
+    parent = os.getpid()
 
     def fn(i):
-        if i == 1:
+        if os.getpid() != parent:
             os.kill(os.getpid(), signal.SIGKILL)            # e.g. the kernel's out-of-memory killer
+        time.sleep(0.01)
         return i
 
     with pytest.raises(parallel.WorkerError, match="died"):
-        parallel.run_blocks(fn, [0, 1, 2, 3], workers=2)
+        parallel.run_blocks(fn, list(range(40)), workers=2)
+
+
+def test_a_slow_process_takes_fewer_blocks():
+    # the blocks are handed out as asked for: a process held up (here: the parent,
+    # 0.2 s a block) leaves the rest to the other
+    import os
+    import time
+    parent = os.getpid()
+
+    def fn(i):
+        if os.getpid() == parent:
+            time.sleep(0.2)
+        return os.getpid()
+
+    who = parallel.run_blocks(fn, list(range(12)), workers=2)
+    assert len(who) == 12 and who.count(parent) <= 3
 
 
 def test_no_process_to_fork_runs_every_block_here(monkeypatch):
