@@ -706,16 +706,21 @@ class _Kin:
             self.Pc[j] = x
         return x
 
-    def _drop(self, j, rotations=True):
+    def _drop(self, j, rotations=True, own_position=True):
+        """Forget what depends on joint j: the globals of its subtree
+        (rotations) and the positions below it, and its own position unless
+        only its rotation changed (own_position=False: a joint's position
+        hangs on its ancestors alone)."""
         for d in self.subtree[j]:
             if rotations:
                 self.Gc.pop(d, None)
-            self.Pc.pop(d, None)
+            if own_position or d != j:
+                self.Pc.pop(d, None)
 
     def set_global(self, j, g):
         p = self.sk.parents[j]
         self.L[j] = g if p < 0 else Q.inv_mul(self.glob(p), g)
-        self._drop(j)
+        self._drop(j, own_position=False)
         self.Gc[j] = g
 
     def set_globals(self, joints, g, parents_g=None):
@@ -732,7 +737,7 @@ class _Kin:
         loc = Q.inv_mul(parents_g, g)
         for i, j in enumerate(joints):
             self.L[j] = loc[i]
-            self._drop(j)
+            self._drop(j, own_position=False)
             self.Gc[j] = g[i]
 
     def set_chain(self, chain, g):
@@ -747,7 +752,7 @@ class _Kin:
         prev[0] = self.glob(p)
         prev[1:] = g[:-1]
         loc = Q.inv_mul(prev, g)
-        self._drop(chain[0])
+        self._drop(chain[0], own_position=False)
         for i, j in enumerate(chain):
             self.L[j] = loc[i]
             self.Gc[j] = g[i]
