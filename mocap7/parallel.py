@@ -77,6 +77,16 @@ def _tickets_left(fd: int) -> int | None:
         return None
 
 
+def _reap(pid: int, wait: bool) -> None:
+    """Collect a finished child's exit. One that sent its results may still
+    be tearing down its copy of this process's memory (some 10 ms for a
+    big take): it is collected by a thread meanwhile instead of waited for."""
+    if wait:
+        os.waitpid(pid, 0)
+    elif os.waitpid(pid, os.WNOHANG)[0] == 0:       # still exiting
+        threading.Thread(target=os.waitpid, args=(pid, 0), daemon=True).start()
+
+
 def run_blocks(fn, blocks: list, workers: int, progress=None) -> list:
     """fn(block) for every block, in `workers` processes; returns the results
     in block order. fn's results must pickle (keep them small: big outputs go
@@ -168,7 +178,7 @@ def run_blocks(fn, blocks: list, workers: int, progress=None) -> list:
     for pid, r in children:
         with os.fdopen(r, "rb") as f:
             data = f.read()
-        os.waitpid(pid, 0)
+        _reap(pid, wait=not data)
         if error is None:
             msg = pickle.loads(data) if data else ("error", None, "a worker process died")
             if msg[0] == "ok":

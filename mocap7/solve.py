@@ -1349,14 +1349,18 @@ def _speed(p, rate_hz):
     for a in range(0, F, TAKE_CHUNK):
         b = min(F, a + TAKE_CHUNK)
         lo, hi = max(a, 1), min(b, F - 1)            # central differences on the inside frames
-        d = np.empty((b - a, 3))
+        d = Q._empty((b - a, 3))
         d[lo - a:hi - a] = (p[lo + 1:hi + 1] - p[lo - 1:hi - 1]) / 2.0
         if a == 0:
             d[0] = p[1] - p[0]
         if b == F:
             d[-1] = p[-1] - p[-2]
         d *= d
-        np.sqrt(d.sum(axis=-1), out=v[a:b])
+        # the squares summed x + y + z, in that order (as d.sum(axis=-1) adds three)
+        s = v[a:b]
+        np.add(d[:, 0], d[:, 1], out=s)
+        s += d[:, 2]
+        np.sqrt(s, out=s)
     v *= rate_hz
     return v
 
