@@ -86,24 +86,21 @@ def conj(q: np.ndarray) -> np.ndarray:
 inv = conj  # for unit quaternions
 
 
+# M(b) with a * b == a @ M and N(a) with a * b == b @ N, as gathers of the quaternion's
+# components (rows: w x y z / -x w -z y / -y z w -x / -z -y x w for M)
+_PERM = np.array([[0, 1, 2, 3], [1, 0, 3, 2], [2, 3, 0, 1], [3, 2, 1, 0]])
+_RIGHT_SIGN = np.array([[1.0, 1, 1, 1], [-1, 1, -1, 1], [-1, 1, 1, -1], [-1, -1, 1, 1]])
+_LEFT_SIGN = np.array([[1.0, 1, 1, 1], [-1, 1, 1, -1], [-1, -1, 1, 1], [-1, 1, -1, 1]])
+
+
 def _right_matrix(b: np.ndarray) -> np.ndarray:
     """M (..., 4, 4) with a * b == a @ M, for quaternions b (..., 4)."""
-    if b.ndim == 1:
-        w, x, y, z = b.tolist()
-        return np.array([[w, x, y, z], [-x, w, -z, y], [-y, z, w, -x], [-z, -y, x, w]])
-    w, x, y, z = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return np.stack([np.stack([w, x, y, z], -1), np.stack([-x, w, -z, y], -1),
-                     np.stack([-y, z, w, -x], -1), np.stack([-z, -y, x, w], -1)], -2)
+    return np.asarray(b, dtype=float)[..., _PERM] * _RIGHT_SIGN
 
 
 def _left_matrix(a: np.ndarray) -> np.ndarray:
     """N (..., 4, 4) with a * b == b @ N, for quaternions a (..., 4)."""
-    if a.ndim == 1:
-        w, x, y, z = a.tolist()
-        return np.array([[w, x, y, z], [-x, w, z, -y], [-y, -z, w, x], [-z, y, -x, w]])
-    w, x, y, z = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    return np.stack([np.stack([w, x, y, z], -1), np.stack([-x, w, z, -y], -1),
-                     np.stack([-y, -z, w, x], -1), np.stack([-z, y, -x, w], -1)], -2)
+    return np.asarray(a, dtype=float)[..., _PERM] * _LEFT_SIGN
 
 
 def _one_per_row(a: np.ndarray, b: np.ndarray) -> bool:
@@ -226,11 +223,9 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     if v.ndim == 1 and q.ndim > 1:
         return _rotate_const(q, v)
     if _one_per_row(q, v) and q.ndim == 3:
-        # one vector per leading index (n, 1, 3) for (n, F, 4) rotations: a row at a time
-        out = _empty(np.broadcast_shapes(q.shape[:-1], v.shape[:-1]) + (3,))
-        for i in range(q.shape[0]):
-            out[i] = _rotate_const(q[i], v[i if v.shape[0] > 1 else 0, 0])
-        return out
+        # one vector per leading index (n, 1, 3) for (n, F, 4) rotations: one batched product
+        n = q.shape[0]
+        return _rotate_rows(q, np.broadcast_to(v[:, 0], (n, 3)))
     if _one_per_row(q, v):
         # one vector c for many rotations: u x c is the matrix product u @ K(c)
         c = v[..., 0, :]
@@ -304,30 +299,55 @@ def unscale(v: np.ndarray, s: np.ndarray) -> np.ndarray:
     return _per_vector(np.divide, v, s)
 
 
+# rotate(q, c) = R(q) c, R's entries quadratic forms of q (for unit q): R c = M(c) qq with qq
+# the ten products of q's components (_PAIRS) and M(c) (3, 10) = c @ _ROT_QUAD reshaped
+_PAIRS = ((0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3), (3, 3))
+
+
+def _rot_quad() -> np.ndarray:
+    """(3, 30): row j holds the coefficients of c_j in M(c) (3, 10), flattened."""
+    pair = {p: k for k, p in enumerate(_PAIRS)}
+    terms = {  # R[i, j] as signed pairs: R = [[ww+xx-yy-zz, 2(xy-wz), 2(xz+wy)], ...]
+        (0, 0): ((0, 0, 1), (1, 1, 1), (2, 2, -1), (3, 3, -1)), (0, 1): ((1, 2, 2), (0, 3, -2)),
+        (0, 2): ((1, 3, 2), (0, 2, 2)), (1, 0): ((1, 2, 2), (0, 3, 2)),
+        (1, 1): ((0, 0, 1), (1, 1, -1), (2, 2, 1), (3, 3, -1)), (1, 2): ((2, 3, 2), (0, 1, -2)),
+        (2, 0): ((1, 3, 2), (0, 2, -2)), (2, 1): ((2, 3, 2), (0, 1, 2)),
+        (2, 2): ((0, 0, 1), (1, 1, -1), (2, 2, -1), (3, 3, 1))}
+    T = np.zeros((3, 3, 10))
+    for (i, j), row in terms.items():
+        for a, b, v in row:
+            T[j, i, pair[(a, b)]] += v
+    return T.reshape(3, 30)
+
+
+_ROT_QUAD = _rot_quad()
+
+
+def _quad_products(q: np.ndarray) -> np.ndarray:
+    """The ten products q_a q_b (_PAIRS) of quaternions q (..., 4): (10, ...)."""
+    qq = np.empty((10,) + q.shape[:-1])
+    c = [q[..., i] for i in range(4)]
+    for k, (a, b) in enumerate(_PAIRS):
+        np.multiply(c[a], c[b], out=qq[k])
+    return qq
+
+
 def _rotate_const(q: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """rotate(q, c) of one vector c (3,) by many rotations q (..., 4):
-    t = 2 u x c (c's components as numbers), out = c + w t + u x t."""
-    cx, cy, cz = (float(e) for e in c)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    sh = q.shape[:-1]
-    out = _empty(sh + (3,))
-    tmp, acc = np.empty(sh), np.empty(sh)
-    t = np.empty((3,) + sh)
-    for i, (p1, s1, p2, s2) in enumerate(((y, 2.0 * cz, z, 2.0 * cy), (z, 2.0 * cx, x, 2.0 * cz),
-                                          (x, 2.0 * cy, y, 2.0 * cx))):
-        np.multiply(p1, s1, out=t[i])
-        np.multiply(p2, s2, out=tmp)
-        t[i] -= tmp
-    tx, ty, tz = t
-    for i, (p1, s1, p2, s2, ti, ci) in enumerate(((y, tz, z, ty, tx, cx), (z, tx, x, tz, ty, cy),
-                                                  (x, ty, y, tx, tz, cz))):
-        np.multiply(p1, s1, out=acc)
-        np.multiply(p2, s2, out=tmp)
-        acc -= tmp
-        np.multiply(w, ti, out=tmp)
-        acc += tmp
-        np.add(acc, ci, out=out[..., i])
-    return out
+    """rotate(q, c) of one vector c (3,) by many unit rotations q (..., 4):
+    R(q) c as the (3, 10) matrix M(c) times the ten products of q's
+    components (one matrix product instead of two cross products)."""
+    lead = q.shape[:-1]
+    M = (np.asarray(c, dtype=float) @ _ROT_QUAD).reshape(3, 10)
+    r = (M @ _quad_products(q).reshape(10, -1)).reshape((3,) + lead)
+    return r.T if r.ndim == 2 else r.transpose(_LAST_FIRST[r.ndim])
+
+
+def _rotate_rows(q: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """rotate(q[i], c[i]) for n rows of rotations q (n, F, 4) and one vector
+    each c (n, 3): the products made once, one batched matrix product."""
+    M = (c @ _ROT_QUAD).reshape(-1, 3, 10)
+    qq = _quad_products(q)                               # (10, n, F)
+    return np.matmul(M, qq.transpose(1, 0, 2)).transpose(0, 2, 1)
 
 
 def inv_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
