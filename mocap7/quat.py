@@ -342,6 +342,17 @@ def _rotate_const(q: np.ndarray, c: np.ndarray) -> np.ndarray:
     return r.T if r.ndim == 2 else r.transpose(_LAST_FIRST[r.ndim])
 
 
+def rotate_each(q: np.ndarray, vs: np.ndarray) -> np.ndarray:
+    """rotate(q, v) for each of m constant vectors vs (m, 3) by the same
+    rotations q (..., 4): (m, ..., 3), the products of q's components made
+    once for all."""
+    vs = np.asarray(vs, dtype=float)
+    lead = q.shape[:-1]
+    M = (vs @ _ROT_QUAD).reshape(-1, 10)                 # (3 m, 10)
+    r = (M @ _quad_products(q).reshape(10, -1)).reshape((len(vs), 3) + lead)
+    return r.transpose((0,) + tuple(range(2, r.ndim)) + (1,))
+
+
 def _rotate_rows(q: np.ndarray, c: np.ndarray) -> np.ndarray:
     """rotate(q[i], c[i]) for n rows of rotations q (n, F, 4) and one vector
     each c (n, 3): the products made once, one batched matrix product."""

@@ -439,21 +439,28 @@ def solve_ik(character, cal: C.Calibration, wpos, wquat, rate_hz, opts: SolveOpt
 def _bones(cal, wpos, wquat, sites, positions=None):
     """The bones of the given sensor sites: rotation g = sensor * mount^-1 and
     joint position = sensor - g mount offset. Returns {site: (g (F, 4), p (F, 3))};
-    positions: the sites whose p is wanted (None: all; the others' p is None)."""
+    positions: the sites whose p is wanted (None: all; the others' p is None).
+
+    All sites at once, stacked (n, F, .) in the order of cal.sites (views of the
+    sensors' columns where the sites are all of them, else gathered): one
+    batched product for the rotations, one for the positions' offsets (of the
+    sites from the first to the last wanted)."""
     all_sites = list(cal.sites)
-    mount_inv = Q.conj(np.asarray(cal.mount_rot, dtype=float))
-    mount_off = np.asarray(cal.mount_off, dtype=float)
-    out = {}
-    for x in sites:
-        # a site at a time from its (strided) column: no gathered copy of the sensors
-        k = all_sites.index(x)
-        g = Q.mul(wquat[:, k], mount_inv[k])
-        p = None
-        if positions is None or x in positions:
-            p = Q.rotate(g, mount_off[k])
-            np.subtract(wpos[:, k], p, out=p)
-        out[x] = (g, p)
-    return out
+    ks = sorted(all_sites.index(x) for x in sites)
+    mount_inv = Q.conj(np.asarray(cal.mount_rot, dtype=float)[ks])
+    mount_off = np.asarray(cal.mount_off, dtype=float)[ks]
+    whole = ks == list(range(wquat.shape[1]))
+    wq = wquat.transpose(1, 0, 2) if whole else np.take(wquat, ks, axis=1).transpose(1, 0, 2)
+    g = Q.mul(wq, mount_inv[:, None])                                  # (n, F, 4)
+    names = [all_sites[k] for k in ks]
+    want = [i for i, x in enumerate(names) if positions is None or x in positions]
+    p = None
+    if want:
+        r = slice(want[0], want[-1] + 1)
+        wp = (wpos.transpose(1, 0, 2) if whole else np.take(wpos, ks, axis=1).transpose(1, 0, 2))[r]
+        p = Q.rotate(g[r], mount_off[r][:, None])
+        np.subtract(wp, p, out=p)
+    return {x: (g[i], p[i - want[0]] if i in want else None) for i, x in enumerate(names) if x in sites}
 
 
 def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep, threads=1) -> dict:
@@ -497,6 +504,8 @@ def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep, 
             irep[f"{side}_foot_contact_fraction"] = round(float(contact.mean()), 4)
         tg[f"p_{side}_ankle"] = p_ankle
         tg[f"pts_{side}_foot"] = tuple(_foot_points(character, side, gpos_T, grot_T))   # (not sliced per block)
+        for limb in ("arm", "leg"):
+            tg[f"hinge_{side}_{limb}"] = tuple(_limb_axes(character, side, limb, gpos_T)[2])   # (the same)
     return tg
 
 
@@ -531,7 +540,7 @@ def _block_targets(character, cal, tg, opts, chest_ok, grot_T, gpos_T, irep) -> 
             if limb == "arm" and opts.elbow_swivel == "wrist":
                 continue        # the elbow's swivel comes from the most probable wrist instead
             end_role = f"{side}_hand" if limb == "arm" else f"{side}_foot"
-            _, _, hinge_T = _limb_axes(character, side, limb, gpos_T)
+            hinge_T = np.array(tg[f"hinge_{side}_{limb}"])
             g_end = tg[f"g_{side}_hand"] if limb == "arm" else tg[f"g_{side}_foot"]
             n = Q.rotate(Q.mul(g_end, Q.conj(grot_T[roles[end_role]])), hinge_T)
             if limb == "leg" and opts.knee_foot_share < 1.0:

@@ -154,8 +154,9 @@ def limb_features(D_body, base, end, D_end, reach, dir2_T, hinge_T, side, R_body
         c = slice(i * F, (i + 1) * F)
         h, f, n = out[1:4, c], out[20:23, c], out[23:26, c]
         _times(R, _columns(end[i] - base[i]), h, transposed=True)
-        _times(R, _columns(Q.rotate(D_end[i], d2[i])), f, transposed=True)
-        _times(R, _columns(Q.rotate(D_end[i], hg[i])), n, transposed=True)
+        fw, nw = Q.rotate_each(D_end[i], np.stack([d2[i], hg[i]]))      # in the world
+        _times(R, _columns(fw), f, transposed=True)
+        _times(R, _columns(nw), n, transposed=True)
         # mirror a right limb (x of positions and directions; an axis also flips as a whole)
         # and scale the place by the reach, in place
         h *= 1.0 / float(reach[i])

@@ -106,3 +106,12 @@ def test_results_are_component_major_and_layout_free():
             assert r.strides[-2] == 8 and r.strides[-1] >= 8 * r.shape[-2], (name, r.strides)
     s = Q.stack([v[0], _component_major(v[1])])
     assert np.array_equal(s, v[:2]) and s.strides == (8 * 40, 8, 8 * 80)
+
+
+def test_rotate_each_is_rotate_of_each_vector():
+    q = Q.normalize(rng.normal(size=(2, 30, 4)))
+    vs = rng.normal(size=(3, 3))
+    r = Q.rotate_each(q, vs)
+    assert r.shape == (3, 2, 30, 3)
+    for i in range(3):
+        np.testing.assert_allclose(r[i], Q.rotate(q, vs[i]), rtol=0, atol=1e-15)
