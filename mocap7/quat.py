@@ -138,34 +138,42 @@ _INV_MUL_TERMS = (((1, 0, 0), (1, 1, 1), (1, 2, 2), (1, 3, 3)),
                   ((1, 0, 3), (-1, 1, 2), (1, 2, 1), (-1, 3, 0)))
 
 
+def _shape(x: np.ndarray, y: np.ndarray) -> tuple:
+    """The broadcast shape of two arrays (the common case, equal shapes, first)."""
+    return x.shape if x.shape == y.shape else np.broadcast_shapes(x.shape, y.shape)
+
+
 def _product(a, b, terms):
     """out[..., i] = sum of sign * a[..., j] * b[..., k] over terms[i] (left to
     right), with two scratch arrays reused: the arithmetic of the written-out
     expressions, fewer temporaries."""
-    shape = np.broadcast_shapes(a.shape, b.shape)
+    shape = _shape(a, b)
     out = _empty(shape)
     acc = np.empty(shape[:-1])
     tmp = np.empty(shape[:-1])
+    ac = [a[..., j] for j in range(4)]
+    bc = [b[..., k] for k in range(4)]
     for i, row in enumerate(terms):
         (_, j, k), *rest = row
-        np.multiply(a[..., j], b[..., k], out=acc)
+        np.multiply(ac[j], bc[k], out=acc)
         for n, (sign, j, k) in enumerate(rest):
-            np.multiply(a[..., j], b[..., k], out=tmp)
-            last = n == len(rest) - 1
-            dst = out[..., i] if last else acc
+            np.multiply(ac[j], bc[k], out=tmp)
+            dst = out[..., i] if n == len(rest) - 1 else acc
             (np.add if sign > 0 else np.subtract)(acc, tmp, out=dst)
     return out
 
 
 def cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Cross product over the last axis (..., 3), faster than np.cross on big arrays."""
-    shape = np.broadcast_shapes(u.shape, v.shape)
+    shape = _shape(u, v)
     out = _empty(shape)
     acc = np.empty(shape[:-1])
     tmp = np.empty(shape[:-1])
+    uc = [u[..., i] for i in range(3)]
+    vc = [v[..., i] for i in range(3)]
     for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):       # out_i = u_j v_k - u_k v_j
-        np.multiply(u[..., j], v[..., k], out=acc)
-        np.multiply(u[..., k], v[..., j], out=tmp)
+        np.multiply(uc[j], vc[k], out=acc)
+        np.multiply(uc[k], vc[j], out=tmp)
         np.subtract(acc, tmp, out=out[..., i])
     return out
 
@@ -282,8 +290,9 @@ def _per_vector(op, v: np.ndarray, s: np.ndarray) -> np.ndarray:
     """op(v, s[..., None]) a component at a time (numpy is slow at
     broadcasting over a short last axis); the same arithmetic."""
     s = np.asarray(s)
-    shape = np.broadcast_shapes(v.shape, s.shape + (1,))
-    out = _empty(shape) if np.result_type(v, s) == np.float64 else np.empty(shape, dtype=np.result_type(v, s))
+    shape = v.shape if s.shape == v.shape[:-1] else np.broadcast_shapes(v.shape, s.shape + (1,))
+    dt = np.result_type(v, s)
+    out = _empty(shape) if dt == np.float64 else np.empty(shape, dtype=dt)
     for i in range(shape[-1]):
         op(v[..., i if v.shape[-1] > 1 else 0], s, out=out[..., i])
     return out
