@@ -11,7 +11,7 @@ scalar first; BVH: Euler degrees) are converted at the edges only, with
 Functions broadcast over leading axes and trust their input (unit
 quaternions where a rotation is meant).
 
-Layout: the arrays made here are component-major (`_empty`): an (F, 4)
+Layout: the arrays made here are component-major (`empty`): an (F, 4)
 result is the transposed view of a (4, F) block (an (n, F, 4) one of a
 (4, n, F) block), so each component's values are contiguous and the
 component-at-a-time arithmetic below reads and writes whole rows (numpy
@@ -26,7 +26,7 @@ import numpy as np
 IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 
 
-def _empty(shape) -> np.ndarray:
+def empty(shape) -> np.ndarray:
     """An uninitialised float array of `shape` (..., k), component-major:
     memory (k, ...), seen with the component axis moved last (a (k,) shape
     is plain)."""
@@ -46,7 +46,7 @@ _FIRST_LAST = {n: (n - 1,) + tuple(range(n - 1)) for n in range(2, 8)}
 def stack(arrays) -> np.ndarray:
     """np.stack(arrays) of equal-shape (F, k) arrays, component-major (n, F, k)."""
     arrays = list(arrays)
-    out = _empty((len(arrays),) + np.shape(arrays[0]))
+    out = empty((len(arrays),) + np.shape(arrays[0]))
     for i, x in enumerate(arrays):
         out[i] = x
     return out
@@ -148,7 +148,7 @@ def _product(a, b, terms):
     right), with two scratch arrays reused: the arithmetic of the written-out
     expressions, fewer temporaries."""
     shape = _shape(a, b)
-    out = _empty(shape)
+    out = empty(shape)
     acc = np.empty(shape[:-1])
     tmp = np.empty(shape[:-1])
     ac = [a[..., j] for j in range(4)]
@@ -166,7 +166,7 @@ def _product(a, b, terms):
 def cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Cross product over the last axis (..., 3), faster than np.cross on big arrays."""
     shape = _shape(u, v)
-    out = _empty(shape)
+    out = empty(shape)
     acc = np.empty(shape[:-1])
     tmp = np.empty(shape[:-1])
     uc = [u[..., i] for i in range(3)]
@@ -265,7 +265,7 @@ def _rotate_components(q: np.ndarray, v: np.ndarray, _inverse: bool = False) -> 
     vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
     t = np.empty((3,) + sh)
     tmp, acc = np.empty(sh), np.empty(sh)
-    out = _empty(sh + (3,))
+    out = empty(sh + (3,))
     for i, (p1, s1, p2, s2) in enumerate(((y, vz, z, vy), (z, vx, x, vz), (x, vy, y, vx))):
         np.multiply(p1, s1, out=t[i])
         np.multiply(p2, s2, out=tmp)
@@ -292,7 +292,7 @@ def _per_vector(op, v: np.ndarray, s: np.ndarray) -> np.ndarray:
     s = np.asarray(s)
     shape = v.shape if s.shape == v.shape[:-1] else np.broadcast_shapes(v.shape, s.shape + (1,))
     dt = np.result_type(v, s)
-    out = _empty(shape) if dt == np.float64 else np.empty(shape, dtype=dt)
+    out = empty(shape) if dt == np.float64 else np.empty(shape, dtype=dt)
     for i in range(shape[-1]):
         op(v[..., i if v.shape[-1] > 1 else 0], s, out=out[..., i])
     return out
@@ -427,7 +427,7 @@ def from_frame(x: np.ndarray, y: np.ndarray, orthonormal: bool = False) -> np.nd
     m00, m10, m20 = x[..., 0], x[..., 1], x[..., 2]
     m01, m11, m21 = y[..., 0], y[..., 1], y[..., 2]
     m02, m12, m22 = z[..., 0], z[..., 1], z[..., 2]
-    q = _empty(x.shape[:-1] + (4,))
+    q = empty(x.shape[:-1] + (4,))
     # 1 +- m00 +- m11 +- m22 (summed left to right) straight into the components
     for i, (s0, s1, s2) in enumerate(((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))):
         qi = q[..., i]
@@ -458,7 +458,7 @@ def from_rotvec(rv: np.ndarray) -> np.ndarray:
     ang = norm(rv)
     half = 0.5 * ang
     s = np.where(ang > 1e-12, np.sin(half) / np.where(ang > 1e-12, ang, 1.0), 0.5 - ang * ang / 48.0)
-    out = _empty(rv.shape[:-1] + (4,))
+    out = empty(rv.shape[:-1] + (4,))
     out[..., 0] = np.cos(half)
     for i in range(3):
         np.multiply(rv[..., i], s, out=out[..., i + 1])
@@ -492,7 +492,7 @@ def between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     v = unscale(v, norm(v))
     c = dot(u, v)
     axis = cross(u, v)
-    q = _empty(np.broadcast_shapes(c.shape + (4,), axis.shape[:-1] + (4,)))
+    q = empty(np.broadcast_shapes(c.shape + (4,), axis.shape[:-1] + (4,)))
     q[..., 0] = 1.0 + c
     q[..., 1:] = axis
     # opposite vectors: rotate pi about any axis perpendicular to u

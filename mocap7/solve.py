@@ -482,7 +482,7 @@ def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep, 
         # the ankle: sensor - (sensor * mount^-1) offset = sensor - sensor (mount^-1 offset)
         k = sites.index(f"{side}_foot")
         c = Q.rotate(Q.conj(np.asarray(cal.mount_rot[k], dtype=float)), np.asarray(cal.mount_off[k], dtype=float))
-        p_ankle = Q._empty((wpos.shape[0], 3))
+        p_ankle = Q.empty((wpos.shape[0], 3))
         for a in range(0, wpos.shape[0], TAKE_CHUNK):      # in chunks that stay in the cache
             b = a + TAKE_CHUNK
             p_ankle[a:b] = (wpos[a:b, k] - Q.rotate(wquat[a:b, k], c)) / r_leg
@@ -812,7 +812,7 @@ def _bend_chain(sk, top, bottom, D_top, D_bottom, grot_T, gpos_T, kin, target, i
                   for i, j in enumerate(chain)])
     # slerp(D_top, D_bottom, w) for all joints at once: D_top exp(w log(D_top^-1 D_bottom));
     # the bottom joint (w = 1) is D_bottom itself
-    D = Q._empty((len(chain),) + D_bottom.shape)
+    D = Q.empty((len(chain),) + D_bottom.shape)
     mid = np.flatnonzero(w != 1.0)
     if len(mid):
         rv = Q.to_rotvec(Q.inv_mul(D_top, D_bottom))
@@ -847,7 +847,7 @@ def _scaled_rotvecs(rv: np.ndarray, w: np.ndarray) -> np.ndarray:
     rotation made from (F,) rows (cos and sin of the half angles, the
     vector part rv times w sin(h) / (w |rv|))."""
     ang = Q.norm(rv)
-    out = Q._empty(w.shape + rv.shape[:-1] + (4,))
+    out = Q.empty(w.shape + rv.shape[:-1] + (4,))
     for i, wi in enumerate(w.tolist()):
         a = ang * wi
         h = 0.5 * a
@@ -884,7 +884,7 @@ def _clavicle(sk, cl, ua, p_wrist, grot_T, gpos_T, G, P, set_global, D_chest, sg
     hy = 0.5 * np.minimum(prot, np.radians(25))
     cz, sz = np.cos(hz), np.sin(hz) * sgn
     cy, sy = np.cos(hy), np.sin(hy) * -sgn
-    q = Q._empty(hz.shape + (4,))
+    q = Q.empty(hz.shape + (4,))
     for i, (a, b) in enumerate(((cy, cz), (sy, sz), (sy, cz), (cy, sz))):
         np.multiply(a, b, out=q[:, i])
     Dl = Q.mul(D_chest, q)
@@ -1358,7 +1358,7 @@ def _speed(p, rate_hz):
     for a in range(0, F, TAKE_CHUNK):
         b = min(F, a + TAKE_CHUNK)
         lo, hi = max(a, 1), min(b, F - 1)            # central differences on the inside frames
-        d = Q._empty((b - a, 3))
+        d = Q.empty((b - a, 3))
         d[lo - a:hi - a] = (p[lo + 1:hi + 1] - p[lo - 1:hi - 1]) / 2.0
         if a == 0:
             d[0] = p[1] - p[0]

@@ -104,6 +104,7 @@ def test_results_are_component_major_and_layout_free():
         assert np.allclose(plain, cm, rtol=0, atol=1e-15), name
         for r in (plain, cm):
             assert r.strides[-2] == 8 and r.strides[-1] >= 8 * r.shape[-2], (name, r.strides)
+    assert Q.empty((5, 3)).strides == (8, 40) and Q.empty((2, 5, 4)).strides == (40, 8, 80)
     s = Q.stack([v[0], _component_major(v[1])])
     assert np.array_equal(s, v[:2]) and s.strides == (8 * 40, 8, 8 * 80)
 
