@@ -52,13 +52,15 @@ def two_bone(base: np.ndarray, target: np.ndarray, L1, L2,
 
 
 def two_bone_directions(base: np.ndarray, target: np.ndarray, L1, L2,
-                        bend_dir: np.ndarray, soft: float = 0.0, min_angle: float = 0.0):
+                        bend_dir: np.ndarray, soft: float = 0.0, min_angle: float = 0.0, du=None):
     """two_bone's solution as what a limb's rotations are made of: the unit
     directions of the upper bone (mid - base) / L1 and of the lower bone
     (end - mid) / L2, the reach ratio and the plane's normal (the same
-    triangle, without the joints' positions or the interior angle)."""
+    triangle, without the joints' positions or the interior angle).
+    du: the base-target distance (..., F) and unit axis (..., F, 3) if the
+    caller has them (as _triangle makes them)."""
     L1 = np.asarray(L1, dtype=float)
-    d, u, de, cos_a, sin_a, _, b = _triangle(base, target, L1, L2, bend_dir, soft, min_angle, False)
+    d, u, de, cos_a, sin_a, _, b = _triangle(base, target, L1, L2, bend_dir, soft, min_angle, False, du)
     upper = Q.scale(u, cos_a)
     upper += Q.scale(b, sin_a)
     # end - mid = de u - L1 upper
@@ -68,13 +70,15 @@ def two_bone_directions(base: np.ndarray, target: np.ndarray, L1, L2,
     return upper, lower, d / (L1 + L2), Q.cross(b, u)
 
 
-def _triangle(base, target, L1, L2, bend_dir, soft, min_angle, angle):
+def _triangle(base, target, L1, L2, bend_dir, soft, min_angle, angle, du=None):
     """The common part of two_bone and two_bone_directions: the base-target
-    distance d and unit axis u, reach_geometry's values and the unit bend
-    direction b perpendicular to u."""
-    axis = target - base
-    d = Q.norm(axis)
-    u = Q.unscale(axis, np.maximum(d, 1e-12))
+    distance d and unit axis u (du if given), reach_geometry's values and the
+    unit bend direction b perpendicular to u."""
+    if du is None:
+        axis = target - base
+        d = Q.norm(axis)
+        du = (d, Q.unscale(axis, np.maximum(d, 1e-12)))
+    d, u = du
     de, cos_a, sin_a, psi = reach_geometry(d, L1, L2, soft, min_angle, angle)
     # bend direction perpendicular to the axis
     b = bend_dir - Q.scale(u, Q.dot(bend_dir, u))

@@ -929,7 +929,10 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
     dir2_T = _unit(gpos_T[C] - gpos_T[B])
     hinge_T = _unit(Q.cross(dir1_T, np.array([BEND_MOTION[k] for k in kinds])))
     D_end = Q.mul(Q.stack([l["g_end"] for l in limbs]), Q.conj(grot_T[C])[:, None])
-    u = _unit(target - base)
+    # the base-to-target distance and axis, once for the swivel and the triangle
+    axis = target - base
+    d = Q.norm(axis)
+    u = Q.unscale(axis, np.maximum(d, 1e-12))
     # the limb bends in the plane whose normal is the end sensor's hinge axis (made in _sensor_targets)
     sw = [i for i, l in enumerate(limbs) if l["kind"] == "arm" and l["swivel"] == "wrist"]
     nv = [i for i in range(len(limbs)) if i not in sw]
@@ -950,7 +953,8 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
                                    dir2_T[i_sw], hinge_T[i_sw], side, R_body=R_c)
             prior = SP.predict(SP.load("arm"), phi, D_c, side, R_body=R_c) * wp[:, None, None]
         bend_n[i_sw] = _swivel_by_wrist(base[i_sw], target[i_sw], L1[i_sw], L2[i_sw], D_end[i_sw], dir1_T[i_sw],
-                                        dir2_T[i_sw], hinge_T[i_sw], soft[i_sw], box=box, prior=prior)
+                                        dir2_T[i_sw], hinge_T[i_sw], soft[i_sw], box=box, prior=prior,
+                                        du=(d[i_sw], u[i_sw]))
     # (vectors times a number each with quat.scale, a component at a time; bend_n's length
     # once for the weight and the unit)
     ln = Q.norm(bend_n)
@@ -975,7 +979,7 @@ def _solve_limbs(sk, limbs, grot_T, gpos_T, kin, reach, box=1):
         b_l -= Q.scale(u[i_legs], Q.dot(b_l, u[i_legs]))
         bend[i_legs] = _unit(b_l) + SP.predict(SP.load("leg"), phi, D_h, side, R_body=R_h) * wl[:, None, None]
     upper, lower, ratio, normal = ik.two_bone_directions(base, target, L1, L2, bend, soft=soft,
-                                                         min_angle=np.radians(25))
+                                                         min_angle=np.radians(25), du=(d, u))
     unreach = np.mean(ratio > 1.0, axis=-1)
     for i, l in enumerate(limbs):
         reach[l["name"]] = float(unreach[i])
@@ -1122,7 +1126,7 @@ def _swivel_box(rate_hz: float) -> int:
 
 
 def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft, K=SWIVEL_SAMPLES, box=1,
-                     prior=None):
+                     prior=None, du=None):
     """The elbow's swivel that makes the wrist's rotation the most probable.
 
     For candidate swivels phi about the shoulder-to-wrist axis u, the hand's
@@ -1147,11 +1151,14 @@ def _swivel_by_wrist(base, target, L1, L2, D_end, dir1_T, dir2_T, hinge_T, soft,
     prior's weight: a von Mises term -2 prior . bend(phi) joins each
     candidate's cost (its own form B cos(phi) + C sin(phi); not averaged).
     Arrays are stacked limbs: base, target (n, F, 3), D_end (n, F, 4), L1, L2
-    (n, 1), dir1_T, dir2_T, hinge_T (n, 3). Returns bend directions (n, F, 3)
-    for two_bone."""
-    axis = target - base
-    d = Q.norm(axis)
-    u = Q.unscale(axis, np.maximum(d, 1e-12))
+    (n, 1), dir1_T, dir2_T, hinge_T (n, 3); du: the base-to-target distance
+    and unit axis if made already. Returns bend directions (n, F, 3) for
+    two_bone."""
+    if du is None:
+        axis = target - base
+        d = Q.norm(axis)
+        du = (d, Q.unscale(axis, np.maximum(d, 1e-12)))
+    d, u = du
     # the reference a = u x Z = (u_y, -u_x, 0), or u x X = (0, u_z, -u_y) for an arm along Z
     a = np.zeros_like(u)
     a[..., 0] = u[..., 1]
