@@ -62,7 +62,7 @@ class WorkerError(RuntimeError):
     Errors that pickle (the domain errors) are raised as themselves."""
 
 
-MAX_TICKETS = 8192   # 4-byte tickets in the queue pipe: 32 KB, within any pipe's buffer
+MAX_TICKETS = 1024   # 4-byte tickets in the queue pipe: 4 KB, within the smallest pipe buffer (one page)
 
 
 def _tickets_left(fd: int) -> int | None:

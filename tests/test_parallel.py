@@ -187,3 +187,18 @@ parallel.run_blocks(fn, list(range(200)), workers=2)
     else:
         os.kill(child, signal.SIGKILL)
         raise AssertionError("the worker outlived the killed solve by 5 s")
+
+
+def test_more_blocks_than_tickets_are_handed_out_in_groups(monkeypatch):
+    # the queue holds at most MAX_TICKETS tickets (a pipe's smallest buffer): beyond that
+    # a ticket stands for a few consecutive blocks, and every block still runs once
+    monkeypatch.setattr(parallel, "MAX_TICKETS", 4)
+    out = parallel.shared_empty((10,))
+    out[:] = 0.0
+
+    def fn(i):
+        out[i] += 1.0
+        return i * 3
+
+    assert parallel.run_blocks(fn, list(range(10)), workers=2) == [i * 3 for i in range(10)]
+    np.testing.assert_array_equal(out, np.ones(10))
