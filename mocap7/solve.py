@@ -33,6 +33,8 @@ IK (docs/solve.md):
 """
 from __future__ import annotations
 
+import functools
+
 import time
 from dataclasses import dataclass, field
 
@@ -643,6 +645,25 @@ def _ik_block(character, cal, tg, opts, chest_ok, loc, trans, tpose_m=None, keep
 WRITE_CHUNK = 512  # frames per pass of _Kin.write_into (J joints x 4 x 8 bytes a frame: ~45 KB)
 
 
+@functools.lru_cache(maxsize=16)
+def _subtrees(parents: tuple) -> tuple:
+    """Each joint's subtree (itself first) of the hierarchy `parents` (made
+    once per skeleton, not per block)."""
+    kids = [[] for _ in parents]
+    for j, p in enumerate(parents):
+        if p >= 0:
+            kids[p].append(j)
+    out = []
+    for j in range(len(parents)):
+        sub, stack = [], [j]
+        while stack:
+            x = stack.pop()
+            sub.append(x)
+            stack.extend(kids[x])
+        out.append(tuple(sub))
+    return tuple(out)
+
+
 class _Lazy:
     """`X[:, j]` access to a per-joint function (keeps the helpers' array syntax)."""
 
@@ -670,18 +691,7 @@ class _Kin:
         self.T: dict = {}
         self.Gc: dict = {}
         self.Pc: dict = {}
-        kids = [[] for _ in range(sk.n)]
-        for j, p in enumerate(sk.parents):
-            if p >= 0:
-                kids[p].append(j)
-        self.subtree = []
-        for j in range(sk.n):
-            out, stack = [], [j]
-            while stack:
-                x = stack.pop()
-                out.append(x)
-                stack.extend(kids[x])
-            self.subtree.append(out)
+        self.subtree = _subtrees(tuple(int(p) for p in sk.parents))
         self.G = _Lazy(self.glob)
         self.P = _Lazy(self.pos)
 
