@@ -34,7 +34,6 @@ IK (docs/solve.md):
 from __future__ import annotations
 
 import functools
-
 import time
 from dataclasses import dataclass, field
 
