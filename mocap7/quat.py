@@ -21,6 +21,8 @@ differ.
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
@@ -34,13 +36,29 @@ def empty(shape) -> np.ndarray:
     n = len(shape)
     if n < 2:
         return np.empty(shape)
-    # (transpose with the axes spelled out: np.moveaxis costs ~10 us a call)
-    return np.empty(shape[-1:] + shape[:-1]).transpose(_LAST_FIRST[n] if n < 8 else tuple(range(1, n)) + (0,))
+    return _first_to_last(np.empty(shape[-1:] + shape[:-1]))
 
 
-# the axes that move the first axis last, by number of dimensions (and back)
-_LAST_FIRST = {n: tuple(range(1, n)) + (0,) for n in range(2, 8)}
-_FIRST_LAST = {n: (n - 1,) + tuple(range(n - 1)) for n in range(2, 8)}
+# (transposes with the axes spelled out, remembered by number of dimensions:
+# np.moveaxis costs ~10 us a call)
+@functools.lru_cache(maxsize=None)
+def _axes_first_to_last(n: int) -> tuple:
+    return tuple(range(1, n)) + (0,)
+
+
+@functools.lru_cache(maxsize=None)
+def _axes_last_to_first(n: int) -> tuple:
+    return (n - 1,) + tuple(range(n - 1))
+
+
+def _first_to_last(x: np.ndarray) -> np.ndarray:
+    """np.moveaxis(x, 0, -1), as a view."""
+    return x.transpose(_axes_first_to_last(x.ndim))
+
+
+def _last_to_first(x: np.ndarray) -> np.ndarray:
+    """np.moveaxis(x, -1, 0), as a view."""
+    return x.transpose(_axes_last_to_first(x.ndim))
 
 
 def stack(arrays) -> np.ndarray:
@@ -61,9 +79,8 @@ def _matmul(a: np.ndarray, m: np.ndarray) -> np.ndarray:
         return a @ m
     if m.ndim == 2:
         lead = a.shape[:-1]
-        at = a.T if a.ndim == 2 else a.transpose(_FIRST_LAST[a.ndim] if a.ndim < 8 else np.roll(range(a.ndim), 1))
-        r = (m.T @ at.reshape(a.shape[-1], -1)).reshape(m.shape[-1:] + lead)
-        return r.T if r.ndim == 2 else r.transpose(_LAST_FIRST[r.ndim] if r.ndim < 8 else tuple(range(1, r.ndim)) + (0,))
+        r = m.T @ _last_to_first(a).reshape(a.shape[-1], -1)
+        return _first_to_last(r.reshape(m.shape[-1:] + lead))
     return np.matmul(np.swapaxes(m, -1, -2), np.swapaxes(a, -1, -2)).swapaxes(-1, -2)
 
 
@@ -143,16 +160,20 @@ def _shape(x: np.ndarray, y: np.ndarray) -> tuple:
     return x.shape if x.shape == y.shape else np.broadcast_shapes(x.shape, y.shape)
 
 
+def _bilinear(a: np.ndarray, b: np.ndarray):
+    """What the written-out products of two arrays of vectors work with: the
+    result (component-major, their broadcast shape), two scratch rows, and
+    each operand's components as views."""
+    shape = _shape(a, b)
+    return (empty(shape), np.empty(shape[:-1]), np.empty(shape[:-1]),
+            [a[..., j] for j in range(a.shape[-1])], [b[..., k] for k in range(b.shape[-1])])
+
+
 def _product(a, b, terms):
     """out[..., i] = sum of sign * a[..., j] * b[..., k] over terms[i] (left to
     right), with two scratch arrays reused: the arithmetic of the written-out
     expressions, fewer temporaries."""
-    shape = _shape(a, b)
-    out = empty(shape)
-    acc = np.empty(shape[:-1])
-    tmp = np.empty(shape[:-1])
-    ac = [a[..., j] for j in range(4)]
-    bc = [b[..., k] for k in range(4)]
+    out, acc, tmp, ac, bc = _bilinear(a, b)
     for i, row in enumerate(terms):
         (_, j, k), *rest = row
         np.multiply(ac[j], bc[k], out=acc)
@@ -165,12 +186,7 @@ def _product(a, b, terms):
 
 def cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Cross product over the last axis (..., 3), faster than np.cross on big arrays."""
-    shape = _shape(u, v)
-    out = empty(shape)
-    acc = np.empty(shape[:-1])
-    tmp = np.empty(shape[:-1])
-    uc = [u[..., i] for i in range(3)]
-    vc = [v[..., i] for i in range(3)]
+    out, acc, tmp, uc, vc = _bilinear(u, v)
     for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):       # out_i = u_j v_k - u_k v_j
         np.multiply(uc[j], vc[k], out=acc)
         np.multiply(uc[k], vc[j], out=tmp)
@@ -347,8 +363,7 @@ def _rotate_const(q: np.ndarray, c: np.ndarray) -> np.ndarray:
     components (one matrix product instead of two cross products)."""
     lead = q.shape[:-1]
     M = (np.asarray(c, dtype=float) @ _ROT_QUAD).reshape(3, 10)
-    r = (M @ _quad_products(q).reshape(10, -1)).reshape((3,) + lead)
-    return r.T if r.ndim == 2 else r.transpose(_LAST_FIRST[r.ndim])
+    return _first_to_last((M @ _quad_products(q).reshape(10, -1)).reshape((3,) + lead))
 
 
 def rotate_each(q: np.ndarray, vs: np.ndarray) -> np.ndarray:
@@ -357,9 +372,9 @@ def rotate_each(q: np.ndarray, vs: np.ndarray) -> np.ndarray:
     once for all."""
     vs = np.asarray(vs, dtype=float)
     lead = q.shape[:-1]
-    M = (vs @ _ROT_QUAD).reshape(-1, 10)                 # (3 m, 10)
-    r = (M @ _quad_products(q).reshape(10, -1)).reshape((len(vs), 3) + lead)
-    return r.transpose((0,) + tuple(range(2, r.ndim)) + (1,))
+    M = (vs @ _ROT_QUAD).reshape(len(vs), 3, 10).transpose(1, 0, 2).reshape(-1, 10)   # rows (3, m)
+    r = (M @ _quad_products(q).reshape(10, -1)).reshape((3, len(vs)) + lead)
+    return _first_to_last(r)
 
 
 def _rotate_rows(q: np.ndarray, c: np.ndarray) -> np.ndarray:

@@ -451,17 +451,20 @@ def _bones(cal, wpos, wquat, sites, positions=None):
     mount_inv = Q.conj(np.asarray(cal.mount_rot, dtype=float)[ks])
     mount_off = np.asarray(cal.mount_off, dtype=float)[ks]
     whole = ks == list(range(wquat.shape[1]))
-    wq = wquat.transpose(1, 0, 2) if whole else np.take(wquat, ks, axis=1).transpose(1, 0, 2)
-    g = Q.mul(wq, mount_inv[:, None])                                  # (n, F, 4)
+
+    def by_site(x):
+        """The sites' columns of x (F, S, k) as (n, F, k) (a view when they are all)."""
+        return (x if whole else np.take(x, ks, axis=1)).transpose(1, 0, 2)
+
+    g = Q.mul(by_site(wquat), mount_inv[:, None])                     # (n, F, 4)
     names = [all_sites[k] for k in ks]
     want = [i for i, x in enumerate(names) if positions is None or x in positions]
     p = None
     if want:
         r = slice(want[0], want[-1] + 1)
-        wp = (wpos.transpose(1, 0, 2) if whole else np.take(wpos, ks, axis=1).transpose(1, 0, 2))[r]
         p = Q.rotate(g[r], mount_off[r][:, None])
-        np.subtract(wp, p, out=p)
-    return {x: (g[i], p[i - want[0]] if i in want else None) for i, x in enumerate(names) if x in sites}
+        np.subtract(by_site(wpos)[r], p, out=p)
+    return {x: (g[i], p[i - want[0]] if i in want else None) for i, x in enumerate(names)}
 
 
 def _sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep, threads=1) -> dict:
