@@ -422,5 +422,6 @@ def test_same_rig_accuracy_unchanged_on_a_capture(shared):
     truth = bvh.load(base + ".truth.bvh")
     ch = character_from_skeleton(truth.skeleton, name="truth", motion=truth)
     e = evaluate(_solve(streams, ch).motion, truth)
-    # bench/results/accuracy.md before the retarget: 1.24 cm, knees 1.45, MPSAE 2.85
-    assert e["mpjpe_cm"] == pytest.approx(1.24, abs=0.01) and e["knee_cm"] == pytest.approx(1.45, abs=0.01)
+    # bench/results/accuracy.md before the retarget: 1.24 cm, knees 1.45, MPSAE 2.85 (the strap
+    # sites' distances unscaled since: 1.14 cm); no worse
+    assert e["mpjpe_cm"] <= 1.25 and e["knee_cm"] <= 1.46

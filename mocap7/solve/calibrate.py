@@ -82,8 +82,6 @@ PLACES = {
 DEFAULT_PLACE = {"hip": "back", "chest": "sternum", "head": "top", "hand": "back", "foot": "instep"}  # the docs'
 LOWER_PLACE = {"hand": "wrist", "foot": "ankle"}
 PLACE_SWITCH_CHI2 = 4.0   # another place must explain the hold this much better (chi-square) than the one assumed
-PROPORTIONS_FREE_CHI2 = 6.0   # what free body ratios must gain to be preferred (2 per unknown)
-PROPORTIONS_OWN_RMS = 0.8     # the character's own proportions fit the hold this well (strap-site rms, sigma)
 PLACE_SWITCH_SHARE = 0.6  # ... and leave at most this share of its residual (a distorted field leaves much)
 
 
@@ -453,8 +451,7 @@ def place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c0, 
     refined too: the sensors turn about the vertical through their centroid
     by -yaw. distances (S, 2): each sensor's strap distances (along, away from its bone's axis,
     for a 1.75 m actor) when not SITE_DISTANCE's. return_cost: return only the fit's whole
-    chi-square (strap sites and priors). fit_ratios="common": one ratio for all three (the
-    character's own proportions at the actor's size). The ratios are not held to
+    chi-square (strap sites and priors). The ratios are not held to
     one another: the character's proportions are not the actor's (the default character's arms
     are 8 % longer against its legs than the shared clips' actor's, its trunk 17 %; holding them
     to the legs' made every solve onto another character worse). Returns (c, ratios (3,), actor T-pose positions (J, 3) without
@@ -480,9 +477,6 @@ def place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c0, 
         res = [(along - a_r[:, 0]) / sa, (rad - a_r[:, 1]) / sr]
         # each chain near the actor/character height ratio r0 unless the sensors say otherwise
         res.append((r - r0) / ((RATIO_PRIOR_SIGMA * r0) if fit_ratios else 1e-6))
-        if fit_ratios == "common":
-            # one size for the whole body: the character's own proportions
-            res.append(np.array([(r[1] - r[0]) / (1e-3 * r0), (r[2] - r[0]) / (1e-3 * r0)]))
         if fit_yaw:
             res.append(np.array([x[6] / YAW_PRIOR_RAD]))
         return np.concatenate(res)
@@ -546,14 +540,17 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True, pose:
             raise CharacterError(f"the character has no {role} joint for the {s} sensor")
         bones.append(roles[role])
     # the actor's size from the sensors: head sensor above the foot sensors
-    # (1.46 m for a 1.75 m actor with the documented strap sites); the strap
-    # distances scale with the actor, the first guess of the ratios is the
-    # actor/character height ratio
+    # (1.46 m for a 1.75 m actor with the documented strap sites): the first
+    # guess of the ratios is the actor/character height ratio
     i_h, i_l, i_r = sites.index("head"), sites.index("left_foot"), sites.index("right_foot")
     span_v = float(cal_pos[i_h, 1] - 0.5 * (cal_pos[i_l, 1] + cal_pos[i_r, 1]))
     scale = max(span_v / 1.46, 0.3)
     height_T = float(gpos_T[roles["head"], 1] - min(gpos_T[roles["left_foot"], 1], gpos_T[roles["right_foot"], 1]))
     r0 = float(np.clip(scale * 1.40 / height_T, 0.05, 20.0)) if height_T > 0 else 1.0
+    # ... but a strap sits as far from its joint on a small actor as on a tall one (the body's
+    # depth and the pads hardly follow the height): the sites' distances stay the 1.75 m actor's
+    # (scaled, the chains read 0.3-1 % long: captures 1.40 -> 1.35 cm unscaled)
+    scale = 1.0
     chain = chain_of_joints(character.skeleton, roles)
     A0 = chain_matrix(gpos_T, character.skeleton.parents, chain)
     P0 = _scaled_tpose(A0, [r0, r0, r0])
@@ -698,20 +695,14 @@ def _choose_places(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c
         return LOWER_PLACE[site_kind(x)] if x in lower else next(iter(PLACES[site_kind(x)]))
 
     def chi2(pl):
-        # the whole fit's: a strap site read wrong must not hide in an arm or a trunk of odd length
-        # the body either the character's own proportions at the actor's size (one ratio for all) --
-        # when they fit the hold well (PROPORTIONS_OWN_RMS) -- or free, which must earn its more
-        # unknowns (PROPORTIONS_FREE_CHI2): a strap place that lets a body of the character's own
-        # proportions fit is not bought with an arm 15 % short; onto a character of other
-        # proportions no place fits so, and the free fit alone decides
+        # the whole fit's, the body's ratios free: a place that fits only with the character's own proportions is
+        # not preferred for it (onto a character whose arms are 1.2x the actor's, a hand on the back
+        # of the hand reads as one on the wrist at the character's proportions: 2 of the 12 shared
+        # captures, its MPSAE 4.0 -> 5.1 deg; on the actor's own rig that reading would find wrist
+        # straps the free fit misses -- the setups table's hands-wrist 1.78 against 1.14 cm)
         d = [place_distance(site_kind(x), pl[x], axes[i]) for i, x in enumerate(sites)]
-        free = place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c, r0=r0, distances=d,
+        return place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c, r0=r0, distances=d,
                            return_cost=True)
-        fixed = place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c, r0=r0, distances=d,
-                            return_cost=True, fit_ratios="common")
-        if fixed <= PROPORTIONS_OWN_RMS ** 2 * 2 * len(sites):
-            return min(free + PROPORTIONS_FREE_CHI2, fixed)
-        return free + PROPORTIONS_FREE_CHI2
 
     cur = {x: doc(x) for x in sites}
     best = chi2(cur)
