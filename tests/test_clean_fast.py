@@ -213,6 +213,93 @@ def test_spikes_near_the_bar_in_fast_noisy_motion_match_testing_every_window(mon
         np.testing.assert_array_equal(fast, every)
 
 
+def test_bridge_gains_bound_the_distance_of_every_run_sample_from_its_bridge():
+    r = np.random.default_rng(21)
+    for L in (1, 2, 3):
+        np.testing.assert_allclose(clean._bridge_gains(L), np.abs(_hermite_deviation_in_second_differences(L)),
+                                   atol=1e-12)
+        w = np.cumsum(r.normal(0, 0.05, (20000, L + 4, 3)), axis=1)
+        w[:, 2:L + 2] += r.normal(0, 0.05, (20000, L, 3)) * (r.random((20000, 1, 1)) < 0.5)
+        d2 = Q.norm(w[:, 2:] - 2 * w[:, 1:-1] + w[:, :-2])             # (n, L + 2)
+        T = L + 1.0
+        v0, v1 = (w[:, 1] - w[:, 0]) * T, (w[:, L + 3] - w[:, L + 2]) * T
+        for i in range(1, L + 1):
+            s = i / T
+            bridge = ((2 * s**3 - 3 * s**2 + 1) * w[:, 1] + (s**3 - 2 * s**2 + s) * v0
+                      + (-2 * s**3 + 3 * s**2) * w[:, L + 2] + (s**3 - s**2) * v1)
+            dist = Q.norm(w[:, i + 1] - bridge)
+            bound = d2 @ clean._bridge_gains(L)[i - 1]
+            assert np.all(dist <= bound * (1 + 1e-12) + 1e-15)
+            assert np.max(dist / bound) > 0.9               # and it is tight for some windows
+
+
+def test_windows_whose_bound_is_exact_and_just_over_the_widened_bar_are_kept():
+    # second differences along one line with the signs of a sample's weights:
+    # the triangle inequality is an equality there, and the window scaled so
+    # that the run clears the bar (spike_m + 0.25 |change of velocity|) by a hair
+    r = np.random.default_rng(23)
+    for L in (1, 2, 3):
+        G = _hermite_deviation_in_second_differences(L)
+        n, wins = 400, []
+        while len(wins) < n:
+            u = Q.unit(r.normal(size=3))
+            D = np.sign(G[r.integers(L)]) * r.uniform(0, 1, L + 2)
+            dist = np.min(np.abs(G @ D))
+            turn = abs(D.sum())
+            if dist <= 0.25 * turn + 1e-3:
+                continue
+            D *= 0.045 * (1 + 1e-12) / (dist - 0.25 * turn)
+            w = np.zeros(L + 4)
+            w[1] = r.normal()
+            for j in range(L + 2):
+                w[j + 2] = 2 * w[j + 1] - w[j] + D[j]
+            wins.append(w[:, None] * u + r.normal(0, 1, 3))
+        pos = np.concatenate(wins)[:, None, :]               # one sensor, the windows one after another
+        a = np.arange(n) * (L + 4)
+        k = np.zeros(n, dtype=int)
+        fires, _ = clean._bridge_test(pos[a[:, None] + np.arange(L + 4), k[:, None]], L, 0.045)
+        sq = np.full((pos.shape[0] - 2, 1), np.nan)
+        d2 = pos[2:] - 2 * pos[1:-1] + pos[:-2]
+        sq[:, 0] = np.sum(d2 * d2, axis=-1)[:, 0]
+        ka, _ = clean._within_bounds(pos, sq, a, k, L, 0.045)
+        assert fires.sum() > n // (2 * L) and np.isin(a[fires], ka).all()
+
+
+def test_spikes_in_fast_motion_where_most_windows_are_bent_match_testing_every_window(monkeypatch):
+    # a dance captured at 30 Hz and imported at 100 Hz: second differences of
+    # several cm at every frame (most windows pass the coarse test), glitches
+    # from under the bar of 4.5 cm (widened by the turns) to well over it, some of them side by side
+    r = np.random.default_rng(22)
+    F, S = 4000, 4
+    t = np.arange(F)[:, None, None]
+    pos = 0.15 * np.sin(2 * np.pi * t / r.uniform(8, 20, (1, S, 3)) + r.uniform(0, 6, (1, S, 3)))
+    pos += np.cumsum(r.normal(0, 0.01, (F, S, 3)), axis=0)
+    for _ in range(300):
+        k, a, L = r.integers(S), r.integers(3, F - 8), r.integers(1, 4)
+        pos[a:a + L, k] += r.uniform(0.03, 0.15) * Q.unit(r.normal(size=3))
+    valid = r.random((F, S)) > 0.01
+    pos = np.where(valid[..., None], pos, np.nan)
+    quat = Q.normalize(np.cumsum(r.normal(0, 0.15, (F, S, 4)), axis=0))
+    bent, sq = clean._bent(pos, 0.045)
+    assert bent.mean() > 0.5                               # the coarse test lets most windows through
+    for L in (1, 2, 3):
+        # every window where the bridge test fires is kept, and most others are not
+        a, k = np.nonzero(clean._bent_windows(valid, bent, L))
+        fires, _ = clean._bridge_test(pos[a[:, None] + np.arange(L + 4), k[:, None]], L, 0.045)
+        ka, kk = clean._within_bounds(pos, sq, a, k, L, 0.045)
+        kept = set(zip(ka.tolist(), kk.tolist()))
+        assert fires.sum() > 30 and all((x, y) in kept for x, y in zip(a[fires].tolist(), k[fires].tolist()))
+        assert ka.size < 0.2 * a.size
+    rep_fast = {}
+    fast = clean.detect_spikes(pos, quat, valid, 0.045, 25.0, rep_fast)
+    with monkeypatch.context() as m:
+        m.setattr(clean, "SPIKE_BOUND", np.inf)           # every window tested
+        rep_all = {}
+        every = clean.detect_spikes(pos, quat, valid, 0.045, 25.0, rep_all)
+    assert rep_fast == rep_all and rep_fast["spikes_position"] > 100
+    np.testing.assert_array_equal(fast, every)
+
+
 def test_orientation_spike_between_two_valid_neighbours_matches_the_plain_formula():
     pos, quat, valid = _noisy_take(seed=3)
     got = clean._orientation_spikes(quat, valid, 25.0)

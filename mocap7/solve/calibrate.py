@@ -190,7 +190,7 @@ def find_tpose(pos: np.ndarray, sites, rate_hz: float, min_s: float = 0.6, near:
 # ------------------------------------------------------------------ up / heading
 
 def _stances(pos: np.ndarray, quat: np.ndarray, rate_hz: float, v_max=0.12, w_max_deg=40.0, min_len=4):
-    """Still segments of one foot sensor: list of (a, b) frame ranges."""
+    """Still segments of one foot sensor: arrays (starts, ends) of frame ranges."""
     v = np.linalg.norm(np.gradient(pos, axis=0), axis=-1) * rate_hz
     dq = Q.angle_between(quat[1:], quat[:-1]) * rate_hz
     w = np.degrees(np.concatenate([dq[:1], dq]))
@@ -198,12 +198,79 @@ def _stances(pos: np.ndarray, quat: np.ndarray, rate_hz: float, v_max=0.12, w_ma
     edges = np.diff(np.concatenate([[0], still.astype(int), [0]]))
     a = np.nonzero(edges == 1)[0]
     b = np.nonzero(edges == -1)[0]
-    return [(int(x), int(y)) for x, y in zip(a, b) if y - x >= min_len]
+    keep = b - a >= min_len
+    return a[keep], b[keep]
+
+
+def _stance_middles(pos: np.ndarray, quat: np.ndarray, s0: np.ndarray, s1: np.ndarray):
+    """Per stance, its middle (up to 7 frames about the centre): the mean
+    orientation, sign-continuous and normalized (n, 4), and the median
+    position (n, 3). The stances grouped by the middle's length (4 to 7
+    frames), each group as one array: the numbers of np.mean / np.median
+    of each stance alone."""
+    m = (s0 + s1) // 2
+    lo, hi = np.maximum(s0, m - 3), np.minimum(s1, m + 4)
+    qs, pts = np.empty((s0.size, 4)), np.empty((s0.size, 3))
+    for n in np.unique(hi - lo):
+        sel = np.nonzero(hi - lo == n)[0]
+        idx = lo[sel, None] + np.arange(n)                  # (stances, n)
+        qs[sel] = Q.normalize(np.mean(Q.unroll(quat[idx], axis=1), axis=1))
+        pts[sel] = np.median(pos[idx], axis=1)
+    return qs, pts
+
+
+def _turn_terms(qs: np.ndarray):
+    """The turning evidence of consecutive stances of one foot: each stance
+    i >= 1 against the first and (from i = 2) the one before, in that order.
+    Returns the (2n, 3, 3) terms added to the form one after the other
+    (-w a a^T, then w I, per pair that turned more than 10 degrees; a the
+    rotation axis, w its weight) and the number of such pairs."""
+    n = qs.shape[0]
+    if n < 2:
+        return np.zeros((0, 3, 3)), 0
+    cur = np.concatenate([[1], np.repeat(np.arange(2, n), 2)])
+    ref = np.concatenate([[0], np.stack([np.zeros(n - 2, dtype=int), np.arange(1, n - 1)], axis=1).ravel()])
+    rel = Q.mul(qs[cur], Q.conj(qs[ref]))
+    rel = np.where(rel[:, :1] >= 0, rel, -rel)
+    v = rel[:, 1:]
+    sh = np.sqrt(np.vecdot(v, v))                           # sin(angle / 2); np.linalg.norm's own dot
+    turned = ~(sh < np.sin(np.radians(10) / 2))
+    v, sh = v[turned], sh[turned]
+    a_ = v / sh[:, None]
+    w = (np.float_power(2 * sh, 2) / STANCE_PITCH_RAD ** 2 / 4)[:, None, None]   # float_power: libm pow, as a scalar's **
+    terms = np.empty((2 * sh.size, 3, 3))
+    terms[0::2] = -(w * (a_[:, :, None] * a_[:, None, :]))
+    terms[1::2] = w * np.eye(3)
+    return terms, int(sh.size)
 
 
 PRIOR_TILT_RAD = np.radians(2.5)   # the transmitter is levelled by eye: Z down to within a few degrees
 FLOOR_SIGMA_M = 0.01               # scatter of a planted foot sensor's height
 STANCE_PITCH_RAD = np.radians(3.0)  # how flat "flat" is between two stances
+
+
+def _up_form(pos: np.ndarray, quat: np.ndarray, sites, rate_hz: float, u0: np.ndarray):
+    """estimate_up's 3x3 form (prior, floor, turns) and its counts (turns,
+    stance positions, spread of the stances in metres). Every stance at once
+    (a 1-hour take has thousands); the terms are summed one after the other
+    in a fixed order (np.add.accumulate), so the numbers do not depend on how
+    the stances are grouped."""
+    terms = [((np.eye(3) - np.outer(u0, u0)) / PRIOR_TILT_RAD ** 2)[None]]
+    n_rot, n_pos, spread = 0, 0, 0.0
+    for side in ("left_foot", "right_foot"):
+        k = sites.index(side)
+        s0, s1 = _stances(pos[:, k], quat[:, k], rate_hz)
+        qs, P = _stance_middles(pos[:, k], quat[:, k], s0, s1)
+        if len(P) >= 2:
+            D = P - P.mean(axis=0)
+            terms.append((np.einsum("ni,nj->ij", D, D) / FLOOR_SIGMA_M ** 2)[None])
+            n_pos += len(P)
+            spread = max(spread, float(np.max(np.linalg.norm(D, axis=-1))))
+        # rotations between consecutive stances (and to the first)
+        turns, n = _turn_terms(qs)
+        terms.append(turns)
+        n_rot += n
+    return np.add.accumulate(np.concatenate(terms), axis=0)[-1], n_rot, n_pos, spread
 
 
 def estimate_up(pos: np.ndarray, quat: np.ndarray, sites, window, rate_hz: float, notes: list):
@@ -219,39 +286,9 @@ def estimate_up(pos: np.ndarray, quat: np.ndarray, sites, window, rate_hz: float
         vertical, so the rotation axes between stances give up (strong when
         the actor turns);
       * the prior: -Z of the transmitter, good to a few degrees.
-    With neither travel nor turns the prior stands."""
+    With neither travel nor turns the prior stands (the form: _up_form)."""
     u0 = np.array([0.0, 0.0, -1.0])
-    M = (np.eye(3) - np.outer(u0, u0)) / PRIOR_TILT_RAD ** 2
-    n_rot, n_pos, spread = 0, 0, 0.0
-    for side in ("left_foot", "right_foot"):
-        k = sites.index(side)
-        segs = _stances(pos[:, k], quat[:, k], rate_hz)
-        pts, qs = [], []
-        for (s0, s1) in segs:
-            m = (s0 + s1) // 2
-            lo, hi = max(s0, m - 3), min(s1, m + 4)
-            qs.append(Q.normalize(np.mean(Q.unroll(quat[lo:hi, k]), axis=0)))
-            pts.append(np.median(pos[lo:hi, k], axis=0))
-        if len(pts) >= 2:
-            P = np.array(pts)
-            D = P - P.mean(axis=0)
-            M += np.einsum("ni,nj->ij", D, D) / FLOOR_SIGMA_M ** 2
-            n_pos += len(pts)
-            spread = max(spread, float(np.max(np.linalg.norm(D, axis=-1))))
-        # rotations between consecutive stances (and to the first)
-        for i in range(1, len(qs)):
-            for ref in {0, i - 1}:
-                rel = Q.mul(qs[i], Q.conj(qs[ref]))
-                rel = rel if rel[0] >= 0 else -rel
-                v = rel[1:]
-                sh = np.linalg.norm(v)          # sin(angle / 2)
-                if sh < np.sin(np.radians(10) / 2):
-                    continue
-                a_ = v / sh
-                w = (2 * sh) ** 2 / STANCE_PITCH_RAD ** 2 / 4
-                M -= w * np.outer(a_, a_)
-                M += w * np.eye(3)
-                n_rot += 1
+    M, n_rot, n_pos, spread = _up_form(pos, quat, sites, rate_hz, u0)
     _, V = np.linalg.eigh(M)
     up = V[:, 0]
     if up @ u0 < 0:

@@ -31,6 +31,7 @@ numbers, bit for bit, as the plain formula (tests/test_clean_fast.py).
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import replace
 
 import numpy as np
@@ -315,13 +316,13 @@ def detect_spikes(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, spike_m:
     Orientation: a sample further than `spike_deg` from both neighbours,
     beyond half the neighbours' own separation.
 
-    Both tests run only where they can fire (see _bent and
+    Both tests run only where they can fire (see _bent, _bridge_bounds and
     _orientation_spikes): the few candidates are gathered and tested by the
     formulas above, so the result is that of testing every sample."""
     F = pos.shape[0]
     bad = np.zeros(valid.shape, dtype=bool)
-    bent = _bent(pos, spike_m)
-    cands = [_spike_runs(pos, valid, bent, spike_m, L) for L in (1, 2, 3)]
+    bent, size = _bent(pos, spike_m)
+    cands = [_spike_runs(pos, valid, bent, size, spike_m, L) for L in (1, 2, 3)]
     score, start, length, sensor = (np.concatenate(c) for c in zip(*cands))
     # a spike also bends the bridges of the runs next to it: keep the best
     # explanation, then only runs that do not touch an accepted one
@@ -336,15 +337,19 @@ def detect_spikes(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, spike_m:
     return valid & ~bad
 
 
-def _spike_runs(pos: np.ndarray, valid: np.ndarray, bent: np.ndarray, spike_m: float, L: int):
+def _spike_runs(pos: np.ndarray, valid: np.ndarray, bent: np.ndarray | None, size: np.ndarray | None,
+                spike_m: float, L: int):
     """The glitch runs of length L (see detect_spikes): arrays (score, start, L, sensor)."""
     F = pos.shape[0]
     empty = (np.zeros(0), np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp))
     if F - L - 3 <= 0:
         return empty
     a, k = np.nonzero(_bent_windows(valid, bent, L))
+    if size is not None:
+        a, k = _within_bounds(pos, size, a, k, L, spike_m)
     a += 2
-    w = np.nan_to_num(pos[a[:, None] + np.arange(-2, L + 2), k[:, None]])
+    # all valid, so finite (unless the caller's valid samples are not)
+    w = _finite(pos[a[:, None] + np.arange(-2, L + 2), k[:, None]])
     cond, mag_min = _bridge_test(w, L, spike_m)
     return mag_min[cond], a[cond], np.full(int(cond.sum()), L, dtype=np.intp), k[cond]
 
@@ -352,26 +357,31 @@ def _spike_runs(pos: np.ndarray, valid: np.ndarray, bent: np.ndarray, spike_m: f
 SPIKE_BOUND = 2.0
 
 
-def _bent(pos: np.ndarray, spike_m: float) -> np.ndarray | None:
+def _bent(pos: np.ndarray, spike_m: float):
     """(F - 2, S) bool for centres 1 .. F-2: a second difference of at least
-    spike_m / SPIKE_BOUND (or not finite); None: test every window.
+    spike_m / SPIKE_BOUND (or not finite); and the squared sizes of the
+    second differences (F - 2, S), for _within_bounds. (None, None): test
+    every window.
 
     The Hermite bridge is exact on a straight line, so a sample's distance
     from it is a fixed combination of the window's second differences, at
     most 1.19 times the largest of them (L = 3; 0.75 for L = 1;
     test_clean_fast checks SPIKE_BOUND against it). A run further than
     spike_m from its bridge therefore needs such a second difference in its
-    window; elsewhere the test cannot fire."""
+    window; elsewhere the test cannot fire. SPIKE_BOUND = inf turns both
+    shortcuts off."""
     if not spike_m > 0 or pos.shape[0] < 3:
-        return None
+        return None, None
     n = pos.shape[0] - 2
     bent = np.empty((n,) + pos.shape[1:-1], dtype=bool)
+    sq = np.empty((n,) + pos.shape[1:-1])
     bar = (spike_m / SPIKE_BOUND) ** 2
     for b in range(0, n, BLOCK):                           # blocks: the temporaries stay in cache
         e = min(b + BLOCK, n)
         d2 = pos[b + 2:e + 2] - 2.0 * pos[b + 1:e + 1] + pos[b:e]
-        bent[b:e] = ~(np.einsum("...i,...i->...", d2, d2) < bar)   # NaN: test it
-    return bent
+        sq[b:e] = np.einsum("...i,...i->...", d2, d2)
+        bent[b:e] = ~(sq[b:e] < bar)                       # NaN: test it
+    return bent, (sq if np.isfinite(SPIKE_BOUND) else None)
 
 
 def _bent_windows(valid: np.ndarray, bent: np.ndarray | None, L: int) -> np.ndarray:
@@ -387,6 +397,61 @@ def _bent_windows(valid: np.ndarray, bent: np.ndarray | None, L: int) -> np.ndar
     for j in range(1, L + 2):
         near |= bent[j:j + n]
     return ok & near
+
+
+@functools.lru_cache(maxsize=None)
+def _bridge_gains(L: int) -> np.ndarray:
+    """(L, L + 2): |g_ij| where the distance of run sample i from the Hermite
+    bridge of _bridge_test is sum_j g_ij D_j, D_j the window's second
+    differences at centres a-1 .. a+L (the bridge is exact on a straight
+    line, so the distance is such a combination: solved for here)."""
+    n, T = L + 4, L + 1.0
+    D = np.zeros((n - 2, n))
+    for m in range(n - 2):
+        D[m, m:m + 3] = (1.0, -2.0, 1.0)
+    out = np.empty((L, n - 2))
+    for i in range(1, L + 1):
+        s = i / T
+        h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+        c = np.zeros(n)                                    # the distance as weights of the window's samples
+        c[1 + i] += 1.0
+        c[1] -= h00 + h10 * T
+        c[0] += h10 * T
+        c[L + 2] -= h01 - h11 * T
+        c[L + 3] -= h11 * T
+        out[i - 1] = np.abs(np.linalg.lstsq(D.T, c, rcond=None)[0])
+    return out
+
+
+# slack of the bounds below against the rounding of the bridge test (positions are metres)
+BOUND_RTOL, BOUND_ATOL = 1e-9, 1e-9
+
+
+def _within_bounds(pos: np.ndarray, sq: np.ndarray, a: np.ndarray, k: np.ndarray, L: int, spike_m: float):
+    """Of the candidate windows (first frame a, sensor k), those where the
+    bridge test can fire. Every sample of a glitch run lies further than
+    spike_m + 0.25 |change of velocity| (the bar of _bridge_test) from the
+    bridge, and sample i's distance is at most sum_j g_ij |D_j| (the
+    triangle inequality; _bridge_gains; sq (F - 2, S) the squared |D| at
+    centres 1 .. F-2). The cheap bound first, then the bar where it passes;
+    a bound that is not finite keeps the window."""
+    if a.size == 0:
+        return a, k
+    S = sq.shape[1]
+    flat, at = sq.reshape(-1), a * S + k                  # 1-d gathers: several times faster than 2-d
+    size = [np.sqrt(flat.take(at + j * S)) for j in range(L + 2)]
+    least = None
+    for g in _bridge_gains(L):
+        ub = g[0] * size[0]
+        for j in range(1, L + 2):
+            ub += g[j] * size[j]
+        least = ub if least is None else np.minimum(least, ub, out=least)
+    least = least * (1 + BOUND_RTOL) + BOUND_ATOL
+    keep = np.nonzero(~(least <= spike_m))[0]
+    a, k, least = a[keep], k[keep], least[keep]
+    turn = Q.norm((pos[a + L + 3, k] - pos[a + L + 2, k]) - (pos[a + 1, k] - pos[a, k]))
+    keep = ~(least <= spike_m + 0.25 * turn * (1 - BOUND_RTOL))
+    return a[keep], k[keep]
 
 
 def _bridge_test(w: np.ndarray, L: int, spike_m: float):

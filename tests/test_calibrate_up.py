@@ -1,0 +1,148 @@
+"""Up from the feet over a long take: estimate_up takes every stance at once
+and gives, bit for bit, what the plain stance-by-stance loop gives.
+
+The loop below is the formula (each stance's middle, its mean orientation and
+median position; each stance against the first and the one before). The
+cases are the ones the whole-array version could get wrong: thousands of
+stances, middles of every length (4 to 7 frames), turns under the 10 degree
+bar (skipped), one stance or none (no floor, no turns)."""
+import numpy as np
+import pytest
+
+from mocap7 import quat as Q
+from mocap7.solve import calibrate as C
+from mocap7.take.streams import SITES
+
+RATE = 100.0
+
+
+def _estimate_up_loop(pos, quat, sites, rate_hz, notes):
+    u0 = np.array([0.0, 0.0, -1.0])
+    M = (np.eye(3) - np.outer(u0, u0)) / C.PRIOR_TILT_RAD ** 2
+    n_rot, n_pos, spread = 0, 0, 0.0
+    for side in ("left_foot", "right_foot"):
+        k = sites.index(side)
+        s0s, s1s = C._stances(pos[:, k], quat[:, k], rate_hz)
+        pts, qs = [], []
+        for s0, s1 in zip(s0s.tolist(), s1s.tolist()):
+            m = (s0 + s1) // 2
+            lo, hi = max(s0, m - 3), min(s1, m + 4)
+            qs.append(Q.normalize(np.mean(Q.unroll(quat[lo:hi, k]), axis=0)))
+            pts.append(np.median(pos[lo:hi, k], axis=0))
+        if len(pts) >= 2:
+            P = np.array(pts)
+            D = P - P.mean(axis=0)
+            M += np.einsum("ni,nj->ij", D, D) / C.FLOOR_SIGMA_M ** 2
+            n_pos += len(pts)
+            spread = max(spread, float(np.max(np.linalg.norm(D, axis=-1))))
+        for i in range(1, len(qs)):
+            for ref in {0, i - 1}:
+                rel = Q.mul(qs[i], Q.conj(qs[ref]))
+                rel = rel if rel[0] >= 0 else -rel
+                v = rel[1:]
+                sh = np.linalg.norm(v)
+                if sh < np.sin(np.radians(10) / 2):
+                    continue
+                a_ = v / sh
+                w = (2 * sh) ** 2 / C.STANCE_PITCH_RAD ** 2 / 4
+                M -= w * np.outer(a_, a_)
+                M += w * np.eye(3)
+                n_rot += 1
+    _, V = np.linalg.eigh(M)
+    up = V[:, 0]
+    if up @ u0 < 0:
+        up = -up
+    src = "feet" if (n_rot or spread > 0.3) else "prior"
+    notes.append(f"up from {n_rot} stance rotations and {n_pos} stance positions (spread {spread:.2f} m), "
+                 f"{np.degrees(np.arccos(np.clip(up @ u0, -1, 1))):.2f} deg from the transmitter's -Z")
+    return up / np.linalg.norm(up), src, M
+
+
+def _stepping_take(stances, seed, small_turns=0.3):
+    """Feet that stand still for 4 to 20 frames (noisy: the middles differ from
+    their stance's mean), then move and turn; a share of the turns under 10 deg."""
+    r = np.random.default_rng(seed)
+    S = len(SITES)
+    chunks_p, chunks_q = [], []
+    p = r.normal(0, 0.5, (S, 3))
+    yaw = np.zeros(S)
+    for _ in range(stances):
+        n_still, n_move = int(r.integers(4, 21)), int(r.integers(3, 8))
+        step = r.normal(0, 0.3, (S, 3))
+        turn = np.where(r.random(S) < small_turns, r.uniform(-0.15, 0.15, S), r.uniform(-1.2, 1.2, S))
+        for f in range(n_still + n_move):
+            s_ = 0.0 if f < n_still else (f - n_still + 1) / n_move
+            tilt = Q.from_axis_angle(np.array([1.0, 0.2, 0.0]), 0.002 * r.normal(size=S))
+            q = Q.mul(Q.from_axis_angle(np.array([0.0, 0.0, 1.0]), yaw + s_ * turn), tilt)
+            # sometimes stored as -q (the sign flips within a stance)
+            q = np.where(r.random((S, 1)) < 0.2, -q, q)
+            chunks_q.append(q)
+            chunks_p.append(p + s_ * step + r.normal(0, 0.0004, (S, 3)))
+        p, yaw = p + step, yaw + turn
+    return np.array(chunks_p), np.array(chunks_q)
+
+
+def _turn_terms_loop(qs):
+    out = []
+    for i in range(1, len(qs)):
+        for ref in {0, i - 1}:
+            rel = Q.mul(qs[i], Q.conj(qs[ref]))
+            rel = rel if rel[0] >= 0 else -rel
+            sh = np.linalg.norm(rel[1:])
+            if sh < np.sin(np.radians(10) / 2):
+                continue
+            a_ = rel[1:] / sh
+            w = (2 * sh) ** 2 / C.STANCE_PITCH_RAD ** 2 / 4
+            out += [-(w * np.outer(a_, a_)), w * np.eye(3)]
+    return np.array(out).reshape(-1, 3, 3)
+
+
+@pytest.mark.parametrize("stances,seed", [(2500, 0), (40, 1), (3, 2)])
+def test_estimate_up_over_every_stance_at_once_is_the_stance_loop_bit_for_bit(stances, seed):
+    pos, quat = _stepping_take(stances, seed)
+    sites = list(SITES)
+    s0, s1 = C._stances(pos[:, sites.index("left_foot")], quat[:, sites.index("left_foot")], RATE)
+    middles = np.minimum(s1, (s0 + s1) // 2 + 4) - np.maximum(s0, (s0 + s1) // 2 - 3)
+    assert s0.size >= min(stances, 3) and set(middles.tolist()) >= ({4, 5, 6, 7} if stances > 30 else set())
+    notes, ref_notes = [], []
+    up, src = C.estimate_up(pos, quat, sites, (0, 10), RATE, notes)
+    want, want_src, M = _estimate_up_loop(pos, quat, sites, RATE, ref_notes)
+    assert src == want_src and notes == ref_notes
+    np.testing.assert_array_equal(up, want)
+    # the evidence, not just its smallest eigenvector: the same form, bit for bit
+    form, n_rot, n_pos, _ = C._up_form(pos, quat, sites, RATE, np.array([0.0, 0.0, -1.0]))
+    np.testing.assert_array_equal(form, M)
+    # and each turn's terms (a last bit of one would vanish in the sum)
+    qs = C._stance_middles(pos[:, 5], quat[:, 5], *C._stances(pos[:, 5], quat[:, 5], RATE))[0]
+    terms, n = C._turn_terms(qs)
+    assert terms.shape == (2 * n, 3, 3) and (n > 0) == (stances > 1)
+    np.testing.assert_array_equal(terms, _turn_terms_loop(qs))
+    assert f"up from {n_rot} stance rotations and {n_pos} stance positions" in notes[0]
+
+
+def test_estimate_up_with_no_stance_or_one_keeps_the_prior():
+    r = np.random.default_rng(5)
+    F, sites = 200, list(SITES)
+    # always moving: no stance
+    pos = np.cumsum(r.normal(0, 0.05, (F, len(SITES), 3)), axis=0)
+    quat = Q.normalize(r.normal(size=(F, len(SITES), 4)))
+    for p, q in ((pos, quat), (np.where(np.arange(F)[:, None, None] < 10, pos[:1], pos), quat)):
+        notes, ref_notes = [], []
+        up, src = C.estimate_up(p, q, sites, (0, 10), RATE, notes)
+        want, want_src, _ = _estimate_up_loop(p, q, sites, RATE, ref_notes)
+        assert src == want_src == "prior" and notes == ref_notes
+        np.testing.assert_array_equal(up, want)
+    s0, s1 = C._stances(pos[:, 5], quat[:, 5], RATE)
+    qs, pts = C._stance_middles(pos[:, 5], quat[:, 5], s0, s1)
+    assert qs.shape == (0, 4) and pts.shape == (0, 3) and C._turn_terms(qs)[1] == 0
+
+
+def test_stance_middles_are_each_stances_own_mean_and_median():
+    pos, quat = _stepping_take(300, 7)
+    s0, s1 = C._stances(pos[:, 6], quat[:, 6], RATE)
+    qs, pts = C._stance_middles(pos[:, 6], quat[:, 6], s0, s1)
+    for i, (a, b) in enumerate(zip(s0.tolist(), s1.tolist())):
+        m = (a + b) // 2
+        lo, hi = max(a, m - 3), min(b, m + 4)
+        np.testing.assert_array_equal(qs[i], Q.normalize(np.mean(Q.unroll(quat[lo:hi, 6]), axis=0)))
+        np.testing.assert_array_equal(pts[i], np.median(pos[lo:hi, 6], axis=0))
