@@ -109,7 +109,6 @@ def solve_cmd(takes, out, character, maps, map_file, calibration, from_s, to_s, 
     mocap7 solve session/*.m7 -o out/ --jobs 2
     mocap7 solve capture.fob --rate 30 -o capture.bvh
     """
-    from mocap7.jobs import batch
     from mocap7.jobs.solve_take import solve_take
     from mocap7.solve.options import SolveOptions
 
@@ -146,6 +145,7 @@ def solve_cmd(takes, out, character, maps, map_file, calibration, from_s, to_s, 
                 f"({s['report']['timings_s']['total']:.2f} s)")
         return
     # ---- batch
+    from mocap7.jobs import batch
     if out == "-":
         raise click.BadParameter("many takes need an output directory, not '-'", param_hint="-o")
     if "-" in paths:

@@ -23,7 +23,6 @@ config's directory); `command_defaults(cfg)` turns it into click's
 from __future__ import annotations
 
 import os
-import tomllib
 
 from .errors import DataError
 
@@ -110,6 +109,7 @@ def validate(raw: dict, path: str = FILENAME) -> dict:
 
 
 def loads(text: str, path: str = FILENAME) -> dict:
+    import tomllib                      # here, not at start-up: most runs have no config file
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:

@@ -211,7 +211,7 @@ def _stance_middles(pos: np.ndarray, quat: np.ndarray, s0: np.ndarray, s1: np.nd
     m = (s0 + s1) // 2
     lo, hi = np.maximum(s0, m - 3), np.minimum(s1, m + 4)
     qs, pts = np.empty((s0.size, 4)), np.empty((s0.size, 3))
-    for n in np.unique(hi - lo):
+    for n in np.flatnonzero(np.bincount(hi - lo, minlength=1)):   # the lengths present (np.unique loads numpy.ma)
         sel = np.nonzero(hi - lo == n)[0]
         idx = lo[sel, None] + np.arange(n)                  # (stances, n)
         qs[sel] = Q.normalize(np.mean(Q.unroll(quat[idx], axis=1), axis=1))
@@ -233,7 +233,7 @@ def _turn_terms(qs: np.ndarray):
     rel = Q.mul(qs[cur], Q.conj(qs[ref]))
     rel = np.where(rel[:, :1] >= 0, rel, -rel)
     v = rel[:, 1:]
-    sh = np.sqrt(np.vecdot(v, v))                           # sin(angle / 2); np.linalg.norm's own dot
+    sh = np.sqrt((v[:, None, :] @ v[:, :, None])[:, 0, 0])   # sin(angle / 2), with np.linalg.norm's own dot
     turned = ~(sh < np.sin(np.radians(10) / 2))
     v, sh = v[turned], sh[turned]
     a_ = v / sh[:, None]

@@ -35,11 +35,9 @@ import functools
 from dataclasses import replace
 
 import numpy as np
-from scipy.interpolate import PchipInterpolator
-from scipy.signal import butter, sosfilt, sosfilt_zi, sosfiltfilt
-
 from .. import quat as Q
 from ..take.streams import SensorStreams
+from .filters import butter2, odd_extension, pchip, zero_phase, zero_phase_length
 
 # frames per block where a step would otherwise make temporaries of the whole
 # take (a loop over blocks, never over frames): 4096 x 7 sensors x 4 doubles
@@ -611,7 +609,8 @@ def _fill_in_place(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, rate_hz
 
 
 def _pchip_at(good: np.ndarray, y: np.ndarray, xi: np.ndarray) -> np.ndarray:
-    """PchipInterpolator(good, y[good], axis=0)(xi) for frames xi strictly inside
+    """The PCHIP through the good frames' values (filters.pchip; scipy's
+    PchipInterpolator(good, y[good], axis=0)(xi)) at frames xi strictly inside
     the range of the (sorted) good frames.
 
     A PCHIP piece between two knots depends on those two knots and one more on
@@ -620,8 +619,9 @@ def _pchip_at(good: np.ndarray, y: np.ndarray, xi: np.ndarray) -> np.ndarray:
     given to it: the same numbers, without the derivatives of every knot of a
     long take."""
     piece = np.searchsorted(good, xi) - 1
-    knots = good[np.unique(np.clip(piece[:, None] + np.arange(-1, 3), 0, good.size - 1))]
-    return PchipInterpolator(knots, y[knots], axis=0, extrapolate=False)(xi)
+    around = np.sort(np.clip(piece[:, None] + np.arange(-1, 3), 0, good.size - 1), axis=None)
+    knots = good[around[np.concatenate([[True], around[1:] != around[:-1]])]]   # np.unique (without numpy.ma)
+    return pchip(knots, y[knots], xi)
 
 
 def _gap_runs(valid: np.ndarray):
@@ -652,61 +652,46 @@ def _mark_runs(shape, sensor: np.ndarray, start: np.ndarray, length: np.ndarray)
 
 
 def lowpass(x: np.ndarray, rate_hz: float, cutoff_hz: float | None, axis: int = 0) -> np.ndarray:
-    """Zero-phase Butterworth low-pass (order 2, applied forward and back)."""
+    """Zero-phase Butterworth low-pass (order 2, applied forward and back;
+    filters.butter2, filters.filtfilt_rows), the ends extended by odd
+    reflection over up to 45 samples. Off for no cutoff, a cutoff at or above
+    half the rate, or fewer than 16 samples."""
     if cutoff_hz is None or cutoff_hz <= 0 or cutoff_hz >= 0.5 * rate_hz or x.shape[axis] < 16:
         return x
-    sos = butter(2, cutoff_hz / (0.5 * rate_hz), output="sos")
-    return sosfiltfilt(sos, x, axis=axis, padtype="odd", padlen=min(x.shape[axis] - 1, 3 * 15))
+    return np.moveaxis(_lowpass_frames([np.moveaxis(x, axis, 0)], rate_hz, cutoff_hz)[0], 0, axis)
 
 
 def _lowpass_frames(arrays: list, rate_hz: float, cutoff_hz: float | None) -> list:
-    """lowpass(a, rate_hz, cutoff_hz) along the frames of each (F, ...) array: the
-    same numbers, with fewer copies.
+    """lowpass(a, rate_hz, cutoff_hz) along the frames of each (F, ...) array.
 
-    sosfiltfilt along axis 0 copies each array twice per pass to make its
-    channels rows. Here a few channels at a time (a block of rows small enough
-    to be reused from the heap, not fresh pages) get the odd extension written
-    straight into (channels, frames) rows and sosfiltfilt's own steps: initial
-    state zi times the first sample, forward, then backward from the last
-    output. The results are views laid out like sosfiltfilt's."""
+    A few channels at a time (a block of rows small enough to be reused from
+    the heap, not fresh pages) are read as (channels, frames) rows straight
+    from the frame-major arrays and filtered (filters.zero_phase) into one
+    (channels, samples) array. The results are views of its rows."""
     F = arrays[0].shape[0]
     if cutoff_hz is None or cutoff_hz <= 0 or cutoff_hz >= 0.5 * rate_hz or F < 16:
         return list(arrays)
-    sos = butter(2, cutoff_hz / (0.5 * rate_hz), output="sos")
-    zi = sosfilt_zi(sos).reshape(sos.shape[0], 1, 2)
+    b, a = butter2(cutoff_hz, rate_hz)
     n = min(F - 1, 3 * 15)
-    width = [int(np.prod(a.shape[1:])) for a in arrays]
-    y = np.empty((sum(width), F + 2 * n))                 # the backward pass's output (time reversed)
+    M, off = zero_phase_length(F, n)
+    width = [int(np.prod(arr.shape[1:])) for arr in arrays]
+    y = np.empty((sum(width), M))
     r = 0
-    for a, c in zip(arrays, width):
-        x = a.reshape(F, c).T                             # (channels, frames) view
+    for arr, c in zip(arrays, width):
+        x = arr.reshape(F, c).T                           # (channels, frames) view
         for j in range(0, c, LOWPASS_ROWS):
             rows = x[j:j + LOWPASS_ROWS]
-            ext = _odd_extension_rows(rows, n)
-            fwd, _ = sosfilt(sos, ext, axis=-1, zi=zi * ext[:, :1])
-            y[r + j:r + j + rows.shape[0]], _ = sosfilt(sos, fwd[:, ::-1], axis=-1, zi=zi * fwd[:, -1:])
+            zero_phase(rows, n, b, a, y[r + j:r + j + rows.shape[0]])
         r += c
-    y = y[:, ::-1][:, n:n + F]
     out, r = [], 0
-    for a, c in zip(arrays, width):
-        out.append(np.moveaxis(y[r:r + c].reshape(a.shape[1:] + (F,)), -1, 0))
+    for arr, c in zip(arrays, width):
+        out.append(np.moveaxis(y[r:r + c, off:off + F].reshape(arr.shape[1:] + (F,)), -1, 0))
         r += c
     return out
 
 
 LOWPASS_ROWS = 7        # 7 rows of a 1-hour take at 100 Hz: 20 MB, under glibc's 32 MB mmap threshold
-
-
-def _odd_extension_rows(x: np.ndarray, n: int) -> np.ndarray:
-    """scipy's odd_ext(x, n, axis=-1) of (rows, frames) x as a new contiguous array
-    (x may be a transposed view: copied in blocks of frames that stay in cache)."""
-    F = x.shape[1]
-    ext = np.empty((x.shape[0], F + 2 * n))
-    for b in range(0, F, BLOCK):
-        ext[:, n + b:n + min(b + BLOCK, F)] = x[:, b:b + BLOCK]
-    ext[:, :n] = 2 * x[:, :1] - x[:, n:0:-1]
-    ext[:, n + F:] = 2 * x[:, -1:] - x[:, -2:-(n + 2):-1]
-    return ext
+_odd_extension_rows = odd_extension     # (rows, frames), any layout: the rows zero_phase filters
 
 
 def clean(s: SensorStreams, *, smooth_hz: float | None = 6.0, max_fill_s: float = 0.5,
