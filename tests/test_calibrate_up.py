@@ -16,7 +16,24 @@ from mocap7.take.streams import SITES
 RATE = 100.0
 
 
-def _estimate_up_loop(pos, quat, sites, rate_hz, notes):
+def _turn_terms_loop(qs):
+    """Each stance against the first and the one before: -w a a^T, then w I."""
+    out = []
+    for i in range(1, len(qs)):
+        for ref in {0, i - 1}:
+            rel = Q.mul(qs[i], Q.conj(qs[ref]))
+            rel = rel if rel[0] >= 0 else -rel
+            sh = np.linalg.norm(rel[1:])
+            if sh < np.sin(np.radians(10) / 2):
+                continue
+            a_ = rel[1:] / sh
+            w = (2 * sh) ** 2 / C.STANCE_PITCH_RAD ** 2 / 4
+            out += [-(w * np.outer(a_, a_)), w * np.eye(3)]
+    return np.array(out).reshape(-1, 3, 3)
+
+
+def _up_form_loop(pos, quat, sites, rate_hz):
+    """estimate_up's form stance by stance: (M, turns, stance positions, spread)."""
     u0 = np.array([0.0, 0.0, -1.0])
     M = (np.eye(3) - np.outer(u0, u0)) / C.PRIOR_TILT_RAD ** 2
     n_rot, n_pos, spread = 0, 0, 0.0
@@ -35,27 +52,27 @@ def _estimate_up_loop(pos, quat, sites, rate_hz, notes):
             M += np.einsum("ni,nj->ij", D, D) / C.FLOOR_SIGMA_M ** 2
             n_pos += len(pts)
             spread = max(spread, float(np.max(np.linalg.norm(D, axis=-1))))
-        for i in range(1, len(qs)):
-            for ref in {0, i - 1}:
-                rel = Q.mul(qs[i], Q.conj(qs[ref]))
-                rel = rel if rel[0] >= 0 else -rel
-                v = rel[1:]
-                sh = np.linalg.norm(v)
-                if sh < np.sin(np.radians(10) / 2):
-                    continue
-                a_ = v / sh
-                w = (2 * sh) ** 2 / C.STANCE_PITCH_RAD ** 2 / 4
-                M -= w * np.outer(a_, a_)
-                M += w * np.eye(3)
-                n_rot += 1
-    _, V = np.linalg.eigh(M)
-    up = V[:, 0]
-    if up @ u0 < 0:
-        up = -up
-    src = "feet" if (n_rot or spread > 0.3) else "prior"
-    notes.append(f"up from {n_rot} stance rotations and {n_pos} stance positions (spread {spread:.2f} m), "
-                 f"{np.degrees(np.arccos(np.clip(up @ u0, -1, 1))):.2f} deg from the transmitter's -Z")
-    return up / np.linalg.norm(up), src, M
+        turns = _turn_terms_loop(qs)
+        for t in turns:
+            M += t
+        n_rot += len(turns) // 2
+    return M, n_rot, n_pos, spread
+
+
+def _check_up(pos, quat, sites):
+    """estimate_up against the loop: its form and counts bit for bit, then up the
+    form's smallest eigenvector (towards -Z), 'feet' where there was evidence."""
+    notes = []
+    up, src = C.estimate_up(pos, quat, sites, (0, 10), RATE, notes)
+    M, n_rot, n_pos, spread = _up_form_loop(pos, quat, sites, RATE)
+    form, *counts = C._up_form(pos, quat, sites, RATE, np.array([0.0, 0.0, -1.0]))
+    np.testing.assert_array_equal(form, M)
+    assert counts == [n_rot, n_pos, spread]
+    v = np.linalg.eigh(M)[1][:, 0]
+    np.testing.assert_array_equal(up, (v if v[2] <= 0 else -v) / np.linalg.norm(v))
+    assert src == ("feet" if (n_rot or spread > 0.3) else "prior")
+    assert notes[0].startswith(f"up from {n_rot} stance rotations and {n_pos} stance positions (spread {spread:.2f} m)")
+    return src
 
 
 def _stepping_take(stances, seed, small_turns=0.3):
@@ -82,21 +99,6 @@ def _stepping_take(stances, seed, small_turns=0.3):
     return np.array(chunks_p), np.array(chunks_q)
 
 
-def _turn_terms_loop(qs):
-    out = []
-    for i in range(1, len(qs)):
-        for ref in {0, i - 1}:
-            rel = Q.mul(qs[i], Q.conj(qs[ref]))
-            rel = rel if rel[0] >= 0 else -rel
-            sh = np.linalg.norm(rel[1:])
-            if sh < np.sin(np.radians(10) / 2):
-                continue
-            a_ = rel[1:] / sh
-            w = (2 * sh) ** 2 / C.STANCE_PITCH_RAD ** 2 / 4
-            out += [-(w * np.outer(a_, a_)), w * np.eye(3)]
-    return np.array(out).reshape(-1, 3, 3)
-
-
 @pytest.mark.parametrize("stances,seed", [(2500, 0), (40, 1), (3, 2)])
 def test_estimate_up_over_every_stance_at_once_is_the_stance_loop_bit_for_bit(stances, seed):
     pos, quat = _stepping_take(stances, seed)
@@ -104,34 +106,24 @@ def test_estimate_up_over_every_stance_at_once_is_the_stance_loop_bit_for_bit(st
     s0, s1 = C._stances(pos[:, sites.index("left_foot")], quat[:, sites.index("left_foot")], RATE)
     middles = np.minimum(s1, (s0 + s1) // 2 + 4) - np.maximum(s0, (s0 + s1) // 2 - 3)
     assert s0.size >= min(stances, 3) and set(middles.tolist()) >= ({4, 5, 6, 7} if stances > 30 else set())
-    notes, ref_notes = [], []
-    up, src = C.estimate_up(pos, quat, sites, (0, 10), RATE, notes)
-    want, want_src, M = _estimate_up_loop(pos, quat, sites, RATE, ref_notes)
-    assert src == want_src and notes == ref_notes
-    np.testing.assert_array_equal(up, want)
-    # the evidence, not just its smallest eigenvector: the same form, bit for bit
-    form, n_rot, n_pos, _ = C._up_form(pos, quat, sites, RATE, np.array([0.0, 0.0, -1.0]))
-    np.testing.assert_array_equal(form, M)
+    assert _check_up(pos, quat, sites) == "feet"
     # and each turn's terms (a last bit of one would vanish in the sum)
     qs = C._stance_middles(pos[:, 5], quat[:, 5], *C._stances(pos[:, 5], quat[:, 5], RATE))[0]
     terms, n = C._turn_terms(qs)
     assert terms.shape == (2 * n, 3, 3) and (n > 0) == (stances > 1)
     np.testing.assert_array_equal(terms, _turn_terms_loop(qs))
-    assert f"up from {n_rot} stance rotations and {n_pos} stance positions" in notes[0]
 
 
 def test_estimate_up_with_no_stance_or_one_keeps_the_prior():
     r = np.random.default_rng(5)
     F, sites = 200, list(SITES)
-    # always moving: no stance
+    # always moving: no stance; then one stance at the start
     pos = np.cumsum(r.normal(0, 0.05, (F, len(SITES), 3)), axis=0)
     quat = Q.normalize(r.normal(size=(F, len(SITES), 4)))
-    for p, q in ((pos, quat), (np.where(np.arange(F)[:, None, None] < 10, pos[:1], pos), quat)):
-        notes, ref_notes = [], []
-        up, src = C.estimate_up(p, q, sites, (0, 10), RATE, notes)
-        want, want_src, _ = _estimate_up_loop(p, q, sites, RATE, ref_notes)
-        assert src == want_src == "prior" and notes == ref_notes
-        np.testing.assert_array_equal(up, want)
+    still = np.arange(F)[:, None, None] < 10
+    for p, q, n in ((pos, quat, 0), (np.where(still, pos[:1], pos), np.where(still, quat[:1], quat), 1)):
+        assert C._stances(p[:, 5], q[:, 5], RATE)[0].size == n
+        assert _check_up(p, q, sites) == "prior"
     s0, s1 = C._stances(pos[:, 5], quat[:, 5], RATE)
     qs, pts = C._stance_middles(pos[:, 5], quat[:, 5], s0, s1)
     assert qs.shape == (0, 4) and pts.shape == (0, 3) and C._turn_terms(qs)[1] == 0
