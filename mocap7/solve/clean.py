@@ -35,6 +35,7 @@ import functools
 from dataclasses import replace
 
 import numpy as np
+
 from .. import quat as Q
 from ..take.streams import SensorStreams
 from .filters import butter2, odd_extension, pchip, zero_phase, zero_phase_length
@@ -314,7 +315,7 @@ def detect_spikes(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, spike_m:
     Orientation: a sample further than `spike_deg` from both neighbours,
     beyond half the neighbours' own separation.
 
-    Both tests run only where they can fire (see _bent, _bridge_bounds and
+    Both tests run only where they can fire (see _bent, _within_bounds and
     _orientation_spikes): the few candidates are gathered and tested by the
     formulas above, so the result is that of testing every sample."""
     F = pos.shape[0]
@@ -653,7 +654,7 @@ def _mark_runs(shape, sensor: np.ndarray, start: np.ndarray, length: np.ndarray)
 
 def lowpass(x: np.ndarray, rate_hz: float, cutoff_hz: float | None, axis: int = 0) -> np.ndarray:
     """Zero-phase Butterworth low-pass (order 2, applied forward and back;
-    filters.butter2, filters.filtfilt_rows), the ends extended by odd
+    filters.butter2, filters.zero_phase), the ends extended by odd
     reflection over up to 45 samples. Off for no cutoff, a cutoff at or above
     half the rate, or fewer than 16 samples."""
     if cutoff_hz is None or cutoff_hz <= 0 or cutoff_hz >= 0.5 * rate_hz or x.shape[axis] < 16:

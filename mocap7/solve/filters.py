@@ -258,8 +258,10 @@ def zero_phase(x: np.ndarray, n: int, b: np.ndarray, a: np.ndarray, out: np.ndar
     R, F = x.shape
     L = BLOCK
     M, off = zero_phase_length(F, n)
+    if out.shape != (R, M) or not out.flags.c_contiguous:
+        raise ValueError(f"zero_phase: out must be a C-ordered ({R}, {M}) array")
     nb, p = M // L, off - n
-    Y, Yr, Z = _operators(b, a)
+    _, Yr, Z = _operators(b, a)
     zi = steady_state(b, a)
     xz = np.empty((R, nb, L + 2))
     front, end = odd_ends(x, n)
