@@ -145,3 +145,18 @@ def test_the_solve_imports_no_scipy():
         out = subprocess.run([sys.executable, "-c", code, str(root / "fixtures" / "walk_normal.m7"),
                               str(pathlib.Path(d) / "x.bvh")], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "none"
+
+
+def test_help_loads_no_numpy():
+    """`mocap7 --help` stays under 0.15 s: the command group and its options
+    load no numpy (each command imports the library when it runs)."""
+    code = ("import contextlib, io, sys\n"
+            "from mocap7.cli.main import cli\n"
+            "with contextlib.redirect_stdout(io.StringIO()):\n"
+            "    try:\n"
+            "        cli.main(['--help'], prog_name='mocap7')\n"
+            "    except SystemExit:\n"
+            "        pass\n"
+            "print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in ('numpy', 'scipy'))) or 'none')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "none"
