@@ -119,12 +119,14 @@ def startup(work: str, repeat: int) -> dict:
     for c in cmds.values():                                # warm: disk cache, bytecode
         subprocess.run(c, env=env, stdout=subprocess.DEVNULL, check=True)
     runs = {k: [] for k in cmds}
+    load = os.getloadavg()[0]
     for _ in range(max(1, repeat)):
         for k, c in cmds.items():
             t0 = time.perf_counter()
             subprocess.run(c, env=env, stdout=subprocess.DEVNULL, check=True)
             runs[k].append(round(time.perf_counter() - t0, 3))
-    return {f"{k}_s": min(v) for k, v in runs.items()} | {f"{k}_runs_s": v for k, v in runs.items()}
+    return ({f"{k}_s": min(v) for k, v in runs.items()} | {f"{k}_runs_s": v for k, v in runs.items()}
+            | {"load_average_before": load})
 
 
 def build_faults_take(path: str, shared: str) -> bool:
@@ -152,6 +154,7 @@ def faults_runs(take: str, work: str, repeat: int) -> dict:
     times and clean counts, the peak memory of the process tree."""
     out, rep = os.path.join(work, "faults.bvh"), os.path.join(work, "faults.report.json")
     runs = []
+    load = os.getloadavg()[0]
     for _ in range(max(1, repeat)):
         t0 = time.perf_counter()
         p = subprocess.Popen([MOCAP7, "-q", "solve", take, "-o", out, "--calibration", FAULTS_CALIBRATION,
@@ -169,7 +172,7 @@ def faults_runs(take: str, work: str, repeat: int) -> dict:
                                                                "filled_records", "gaps")}})
     best = min(runs, key=lambda r: r["wall_s"])
     return dict(best, walls_of_runs_s=[r["wall_s"] for r in runs],
-                peak_rss_of_runs_mb=[r["peak_rss_mb"] for r in runs])
+                peak_rss_of_runs_mb=[r["peak_rss_mb"] for r in runs], load_average_before=load)
 
 
 def _startup_md(st: dict) -> list:
@@ -178,7 +181,8 @@ def _startup_md(st: dict) -> list:
             f"{len(st['solve_runs_s'])}: `mocap7 solve fixtures/walk_normal.m7 -o x.bvh` "
             f"**{st['solve_s']:.2f} s** (runs {', '.join(f'{t:.2f}' for t in st['solve_runs_s'])}; "
             f"target 0.5 s), `mocap7 --help` **{st['help_s']:.2f} s** "
-            f"(runs {', '.join(f'{t:.2f}' for t in st['help_runs_s'])}; target 0.15 s).\n"]
+            f"(runs {', '.join(f'{t:.2f}' for t in st['help_runs_s'])}; target 0.15 s); load average "
+            f"{st['load_average_before']:.2f} before.\n"]
 
 
 def _faults_md(fr: dict) -> list:
@@ -199,7 +203,8 @@ def _faults_md(fr: dict) -> list:
     lines.append(f"\nBest of {len(fr['walls_of_runs_s'])} runs (walls "
                  f"{', '.join(f'{w:.2f}' for w in fr['walls_of_runs_s'])} s; targets 10 s and 2 GB); "
                  f"peak memory {fr['peak_rss_mb']:,} MB (the largest process of the solve's tree, "
-                 f"wait4's ru_maxrss; runs {', '.join(str(m) for m in fr['peak_rss_of_runs_mb'])} MB).\n")
+                 f"wait4's ru_maxrss; runs {', '.join(str(m) for m in fr['peak_rss_of_runs_mb'])} MB); "
+                 f"load average {fr['load_average_before']:.2f} before.\n")
     return lines
 
 
