@@ -31,14 +31,14 @@ numbers, bit for bit, as the plain formula (tests/test_clean_fast.py).
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import replace
 
 import numpy as np
-from scipy.interpolate import PchipInterpolator
-from scipy.signal import butter, sosfilt, sosfilt_zi, sosfiltfilt
 
 from .. import quat as Q
 from ..take.streams import SensorStreams
+from .filters import butter2, odd_extension, pchip, zero_phase, zero_phase_length
 
 # frames per block where a step would otherwise make temporaries of the whole
 # take (a loop over blocks, never over frames): 4096 x 7 sensors x 4 doubles
@@ -362,13 +362,13 @@ def detect_spikes(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, spike_m:
     Orientation: a sample further than `spike_deg` from both neighbours,
     beyond half the neighbours' own separation.
 
-    Both tests run only where they can fire (see _bent and
+    Both tests run only where they can fire (see _bent, _within_bounds and
     _orientation_spikes): the few candidates are gathered and tested by the
     formulas above, so the result is that of testing every sample."""
     F = pos.shape[0]
     bad = np.zeros(valid.shape, dtype=bool)
-    bent = _bent(pos, spike_m)
-    cands = [_spike_runs(pos, valid, bent, spike_m, L) for L in (1, 2, 3)]
+    bent, size = _bent(pos, spike_m)
+    cands = [_spike_runs(pos, valid, bent, size, spike_m, L) for L in (1, 2, 3)]
     score, start, length, sensor = (np.concatenate(c) for c in zip(*cands))
     # a spike also bends the bridges of the runs next to it: keep the best
     # explanation, then only runs that do not touch an accepted one
@@ -383,15 +383,19 @@ def detect_spikes(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, spike_m:
     return valid & ~bad
 
 
-def _spike_runs(pos: np.ndarray, valid: np.ndarray, bent: np.ndarray, spike_m: float, L: int):
+def _spike_runs(pos: np.ndarray, valid: np.ndarray, bent: np.ndarray | None, size: np.ndarray | None,
+                spike_m: float, L: int):
     """The glitch runs of length L (see detect_spikes): arrays (score, start, L, sensor)."""
     F = pos.shape[0]
     empty = (np.zeros(0), np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp))
     if F - L - 3 <= 0:
         return empty
     a, k = np.nonzero(_bent_windows(valid, bent, L))
+    if size is not None:
+        a, k = _within_bounds(pos, size, a, k, L, spike_m)
     a += 2
-    w = np.nan_to_num(pos[a[:, None] + np.arange(-2, L + 2), k[:, None]])
+    # all valid, so finite (unless the caller's valid samples are not)
+    w = _finite(pos[a[:, None] + np.arange(-2, L + 2), k[:, None]])
     cond, mag_min = _bridge_test(w, L, spike_m)
     return mag_min[cond], a[cond], np.full(int(cond.sum()), L, dtype=np.intp), k[cond]
 
@@ -399,26 +403,31 @@ def _spike_runs(pos: np.ndarray, valid: np.ndarray, bent: np.ndarray, spike_m: f
 SPIKE_BOUND = 2.0
 
 
-def _bent(pos: np.ndarray, spike_m: float) -> np.ndarray | None:
+def _bent(pos: np.ndarray, spike_m: float):
     """(F - 2, S) bool for centres 1 .. F-2: a second difference of at least
-    spike_m / SPIKE_BOUND (or not finite); None: test every window.
+    spike_m / SPIKE_BOUND (or not finite); and the squared sizes of the
+    second differences (F - 2, S), for _within_bounds. (None, None): test
+    every window.
 
     The Hermite bridge is exact on a straight line, so a sample's distance
     from it is a fixed combination of the window's second differences, at
     most 1.19 times the largest of them (L = 3; 0.75 for L = 1;
     test_clean_fast checks SPIKE_BOUND against it). A run further than
     spike_m from its bridge therefore needs such a second difference in its
-    window; elsewhere the test cannot fire."""
+    window; elsewhere the test cannot fire. SPIKE_BOUND = inf turns both
+    shortcuts off."""
     if not spike_m > 0 or pos.shape[0] < 3:
-        return None
+        return None, None
     n = pos.shape[0] - 2
     bent = np.empty((n,) + pos.shape[1:-1], dtype=bool)
+    sq = np.empty((n,) + pos.shape[1:-1])
     bar = (spike_m / SPIKE_BOUND) ** 2
     for b in range(0, n, BLOCK):                           # blocks: the temporaries stay in cache
         e = min(b + BLOCK, n)
         d2 = pos[b + 2:e + 2] - 2.0 * pos[b + 1:e + 1] + pos[b:e]
-        bent[b:e] = ~(np.einsum("...i,...i->...", d2, d2) < bar)   # NaN: test it
-    return bent
+        sq[b:e] = np.einsum("...i,...i->...", d2, d2)
+        bent[b:e] = ~(sq[b:e] < bar)                       # NaN: test it
+    return bent, (sq if np.isfinite(SPIKE_BOUND) else None)
 
 
 def _bent_windows(valid: np.ndarray, bent: np.ndarray | None, L: int) -> np.ndarray:
@@ -434,6 +443,61 @@ def _bent_windows(valid: np.ndarray, bent: np.ndarray | None, L: int) -> np.ndar
     for j in range(1, L + 2):
         near |= bent[j:j + n]
     return ok & near
+
+
+@functools.lru_cache(maxsize=None)
+def _bridge_gains(L: int) -> np.ndarray:
+    """(L, L + 2): |g_ij| where the distance of run sample i from the Hermite
+    bridge of _bridge_test is sum_j g_ij D_j, D_j the window's second
+    differences at centres a-1 .. a+L (the bridge is exact on a straight
+    line, so the distance is such a combination: solved for here)."""
+    n, T = L + 4, L + 1.0
+    D = np.zeros((n - 2, n))
+    for m in range(n - 2):
+        D[m, m:m + 3] = (1.0, -2.0, 1.0)
+    out = np.empty((L, n - 2))
+    for i in range(1, L + 1):
+        s = i / T
+        h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+        c = np.zeros(n)                                    # the distance as weights of the window's samples
+        c[1 + i] += 1.0
+        c[1] -= h00 + h10 * T
+        c[0] += h10 * T
+        c[L + 2] -= h01 - h11 * T
+        c[L + 3] -= h11 * T
+        out[i - 1] = np.abs(np.linalg.lstsq(D.T, c, rcond=None)[0])
+    return out
+
+
+# slack of the bounds below against the rounding of the bridge test (positions are metres)
+BOUND_RTOL, BOUND_ATOL = 1e-9, 1e-9
+
+
+def _within_bounds(pos: np.ndarray, sq: np.ndarray, a: np.ndarray, k: np.ndarray, L: int, spike_m: float):
+    """Of the candidate windows (first frame a, sensor k), those where the
+    bridge test can fire. Every sample of a glitch run lies further than
+    spike_m + 0.25 |change of velocity| (the bar of _bridge_test) from the
+    bridge, and sample i's distance is at most sum_j g_ij |D_j| (the
+    triangle inequality; _bridge_gains; sq (F - 2, S) the squared |D| at
+    centres 1 .. F-2). The cheap bound first, then the bar where it passes;
+    a bound that is not finite keeps the window."""
+    if a.size == 0:
+        return a, k
+    S = sq.shape[1]
+    flat, at = sq.reshape(-1), a * S + k                  # 1-d gathers: several times faster than 2-d
+    size = [np.sqrt(flat.take(at + j * S)) for j in range(L + 2)]
+    least = None
+    for g in _bridge_gains(L):
+        ub = g[0] * size[0]
+        for j in range(1, L + 2):
+            ub += g[j] * size[j]
+        least = ub if least is None else np.minimum(least, ub, out=least)
+    least = least * (1 + BOUND_RTOL) + BOUND_ATOL
+    keep = np.nonzero(~(least <= spike_m))[0]
+    a, k, least = a[keep], k[keep], least[keep]
+    turn = Q.norm((pos[a + L + 3, k] - pos[a + L + 2, k]) - (pos[a + 1, k] - pos[a, k]))
+    keep = ~(least <= spike_m + 0.25 * turn * (1 - BOUND_RTOL))
+    return a[keep], k[keep]
 
 
 def _bridge_test(w: np.ndarray, L: int, spike_m: float):
@@ -593,7 +657,8 @@ def _fill_in_place(pos: np.ndarray, quat: np.ndarray, valid: np.ndarray, rate_hz
 
 
 def _pchip_at(good: np.ndarray, y: np.ndarray, xi: np.ndarray) -> np.ndarray:
-    """PchipInterpolator(good, y[good], axis=0)(xi) for frames xi strictly inside
+    """The PCHIP through the good frames' values (filters.pchip; scipy's
+    PchipInterpolator(good, y[good], axis=0)(xi)) at frames xi strictly inside
     the range of the (sorted) good frames.
 
     A PCHIP piece between two knots depends on those two knots and one more on
@@ -602,8 +667,9 @@ def _pchip_at(good: np.ndarray, y: np.ndarray, xi: np.ndarray) -> np.ndarray:
     given to it: the same numbers, without the derivatives of every knot of a
     long take."""
     piece = np.searchsorted(good, xi) - 1
-    knots = good[np.unique(np.clip(piece[:, None] + np.arange(-1, 3), 0, good.size - 1))]
-    return PchipInterpolator(knots, y[knots], axis=0, extrapolate=False)(xi)
+    around = np.sort(np.clip(piece[:, None] + np.arange(-1, 3), 0, good.size - 1), axis=None)
+    knots = good[around[np.concatenate([[True], around[1:] != around[:-1]])]]   # np.unique (without numpy.ma)
+    return pchip(knots, y[knots], xi)
 
 
 def _gap_runs(valid: np.ndarray):
@@ -634,61 +700,46 @@ def _mark_runs(shape, sensor: np.ndarray, start: np.ndarray, length: np.ndarray)
 
 
 def lowpass(x: np.ndarray, rate_hz: float, cutoff_hz: float | None, axis: int = 0) -> np.ndarray:
-    """Zero-phase Butterworth low-pass (order 2, applied forward and back)."""
+    """Zero-phase Butterworth low-pass (order 2, applied forward and back;
+    filters.butter2, filters.zero_phase), the ends extended by odd
+    reflection over up to 45 samples. Off for no cutoff, a cutoff at or above
+    half the rate, or fewer than 16 samples."""
     if cutoff_hz is None or cutoff_hz <= 0 or cutoff_hz >= 0.5 * rate_hz or x.shape[axis] < 16:
         return x
-    sos = butter(2, cutoff_hz / (0.5 * rate_hz), output="sos")
-    return sosfiltfilt(sos, x, axis=axis, padtype="odd", padlen=min(x.shape[axis] - 1, 3 * 15))
+    return np.moveaxis(_lowpass_frames([np.moveaxis(x, axis, 0)], rate_hz, cutoff_hz)[0], 0, axis)
 
 
 def _lowpass_frames(arrays: list, rate_hz: float, cutoff_hz: float | None) -> list:
-    """lowpass(a, rate_hz, cutoff_hz) along the frames of each (F, ...) array: the
-    same numbers, with fewer copies.
+    """lowpass(a, rate_hz, cutoff_hz) along the frames of each (F, ...) array.
 
-    sosfiltfilt along axis 0 copies each array twice per pass to make its
-    channels rows. Here a few channels at a time (a block of rows small enough
-    to be reused from the heap, not fresh pages) get the odd extension written
-    straight into (channels, frames) rows and sosfiltfilt's own steps: initial
-    state zi times the first sample, forward, then backward from the last
-    output. The results are views laid out like sosfiltfilt's."""
+    A few channels at a time (a block of rows small enough to be reused from
+    the heap, not fresh pages) are read as (channels, frames) rows straight
+    from the frame-major arrays and filtered (filters.zero_phase) into one
+    (channels, samples) array. The results are views of its rows."""
     F = arrays[0].shape[0]
     if cutoff_hz is None or cutoff_hz <= 0 or cutoff_hz >= 0.5 * rate_hz or F < 16:
         return list(arrays)
-    sos = butter(2, cutoff_hz / (0.5 * rate_hz), output="sos")
-    zi = sosfilt_zi(sos).reshape(sos.shape[0], 1, 2)
+    b, a = butter2(cutoff_hz, rate_hz)
     n = min(F - 1, 3 * 15)
-    width = [int(np.prod(a.shape[1:])) for a in arrays]
-    y = np.empty((sum(width), F + 2 * n))                 # the backward pass's output (time reversed)
+    M, off = zero_phase_length(F, n)
+    width = [int(np.prod(arr.shape[1:])) for arr in arrays]
+    y = np.empty((sum(width), M))
     r = 0
-    for a, c in zip(arrays, width):
-        x = a.reshape(F, c).T                             # (channels, frames) view
+    for arr, c in zip(arrays, width):
+        x = arr.reshape(F, c).T                           # (channels, frames) view
         for j in range(0, c, LOWPASS_ROWS):
             rows = x[j:j + LOWPASS_ROWS]
-            ext = _odd_extension_rows(rows, n)
-            fwd, _ = sosfilt(sos, ext, axis=-1, zi=zi * ext[:, :1])
-            y[r + j:r + j + rows.shape[0]], _ = sosfilt(sos, fwd[:, ::-1], axis=-1, zi=zi * fwd[:, -1:])
+            zero_phase(rows, n, b, a, y[r + j:r + j + rows.shape[0]])
         r += c
-    y = y[:, ::-1][:, n:n + F]
     out, r = [], 0
-    for a, c in zip(arrays, width):
-        out.append(np.moveaxis(y[r:r + c].reshape(a.shape[1:] + (F,)), -1, 0))
+    for arr, c in zip(arrays, width):
+        out.append(np.moveaxis(y[r:r + c, off:off + F].reshape(arr.shape[1:] + (F,)), -1, 0))
         r += c
     return out
 
 
 LOWPASS_ROWS = 7        # 7 rows of a 1-hour take at 100 Hz: 20 MB, under glibc's 32 MB mmap threshold
-
-
-def _odd_extension_rows(x: np.ndarray, n: int) -> np.ndarray:
-    """scipy's odd_ext(x, n, axis=-1) of (rows, frames) x as a new contiguous array
-    (x may be a transposed view: copied in blocks of frames that stay in cache)."""
-    F = x.shape[1]
-    ext = np.empty((x.shape[0], F + 2 * n))
-    for b in range(0, F, BLOCK):
-        ext[:, n + b:n + min(b + BLOCK, F)] = x[:, b:b + BLOCK]
-    ext[:, :n] = 2 * x[:, :1] - x[:, n:0:-1]
-    ext[:, n + F:] = 2 * x[:, -1:] - x[:, -2:-(n + 2):-1]
-    return ext
+_odd_extension_rows = odd_extension     # (rows, frames), any layout: the rows zero_phase filters
 
 
 def clean(s: SensorStreams, *, smooth_hz: float | None = 6.0, max_fill_s: float = 0.5,
