@@ -81,6 +81,19 @@ def solve_ik(character, cal: Calibration, wpos, wquat, rate_hz, opts: SolveOptio
     return loc, trans, irep
 
 
+def ik_block(character, cal: Calibration, tg: dict, opts: SolveOptions, chest_ok=True, tpose=None):
+    """The IK of one block of targets a caller made itself (the live solve,
+    online.py, with its own foot contacts): tg holds sensor_targets' keys for
+    the block's frames (and is extended in place). The swivel's cost is not
+    averaged along time (that looks ahead). Returns local rotations (n, J, 4),
+    local translations (n, J, 3) in character units, and the report values."""
+    n = tg["wpos"].shape[0]
+    J = character.skeleton.n
+    loc, trans = np.empty((n, J, 4)), np.empty((n, J, 3))
+    irep = _ik_block(character, cal, tg, opts, chest_ok, loc, trans, tpose or tpose_m(character))
+    return loc, trans, irep
+
+
 
 
 def _ik_block(character, cal, tg, opts, chest_ok, loc, trans, tpose=None, keep=slice(None), box=1):
