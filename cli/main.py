@@ -41,7 +41,7 @@ def cli(ctx: click.Context, quiet: bool, verbose: bool, config_file: str | None)
 
 def _register() -> None:
     import importlib
-    for mod in ("record", "importcmd", "info", "emulate", "simulate", "evaluate",
+    for mod in ("record", "live", "importcmd", "info", "emulate", "simulate", "evaluate",
                 "solve", "character", "preview", "check"):
         try:
             m = importlib.import_module(f"mocap7.cli.{mod}")

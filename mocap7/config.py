@@ -2,13 +2,13 @@
 
 A flat TOML table; every key is optional:
 
-    port = "/dev/ttyUSB0"          # record
-    baud = 115200                  # record
+    port = "/dev/ttyUSB0"          # record, live
+    baud = 115200                  # record, live
     map = ["hip", "chest", "head", "left_hand", "right_hand", "left_foot", "right_foot"]
                                    # record, import (a list or "hip,chest,...")
     full_scale = 144               # record, import: 36, 72 or 144 inches
     hemisphere = "forward"         # record, import
-    character = "hero.bvh"         # solve: a file (relative to the config file) or "default"
+    character = "hero.bvh"         # solve, live: a file (relative to the config file) or "default"
     format = "bvh"                 # solve: bvh, glb or gltf
 
 Where it comes from: `mocap7 --config FILE ...`, else `./mocap7.toml` when it
@@ -155,6 +155,7 @@ def command_defaults(cfg: dict) -> dict:
     out = {}
     if rec:
         out["record"] = rec
+        out["live"] = dict(rec)
     if dev:
         out["import"] = dict(dev)
     return out

@@ -11,6 +11,11 @@ log cleanly (end record with the summary).
 
 Nothing is written before the flock is configured and checked, so a bad port
 or flock leaves no file; a take that never delivered a byte is deleted.
+
+A tap (`mocap7 live`'s solver) may watch the take: `tap.data(t, bytes)`
+after each chunk is logged, `tap.marker(t, kind, text)` after each marker,
+`tap.status()` -> text added to the status line, `tap.messages()` -> lines
+to say. Each returns at once and never raises: the log never waits for it.
 """
 from __future__ import annotations
 
@@ -80,8 +85,9 @@ class _PortReader(threading.Thread):
 class Recorder:
     """Run `record()` once; `stop()` (or a signal) ends it cleanly."""
 
-    def __init__(self, cfg: RecordSettings, status=None, stdin=None):
+    def __init__(self, cfg: RecordSettings, status=None, stdin=None, tap=None):
         self.cfg = cfg
+        self.tap = tap
         self.status = status if status is not None else sys.stderr
         self.stdin = stdin
         self._stop = False
@@ -126,9 +132,9 @@ class Recorder:
     def _show(self, t0: float) -> None:
         if self.status is None:
             return
-        line = self._status_line(t0)
+        line = self._status_line(t0)[:150] + (self.tap.status() if self.tap is not None else "")
         if self._tty():
-            self.status.write("\r" + line[:150] + "\x1b[K")
+            self.status.write("\r" + line + "\x1b[K")
             self._status_shown = True
         else:
             self.status.write(line + "\n")
@@ -185,7 +191,7 @@ class Recorder:
         self._line = getattr(self, "_line", b"") + data
         while b"\n" in self._line:
             text, self._line = self._line.split(b"\n", 1)
-            self.writer.marker(now, "calibration", text.decode("utf-8", "replace").strip())
+            self._mark(now, "calibration", text.decode("utf-8", "replace").strip())
             self.calibrations += 1
             self._say(f"calibration pose marked at {now - self._t0:.2f} s")
 
@@ -229,6 +235,8 @@ class Recorder:
         kind, t, payload = item
         if kind == "data":
             self.writer.write_chunk(t, payload)
+            if self.tap is not None:
+                self.tap.data(t, payload)
             self.dec.feed(payload)
             self._bytes += len(payload)
             self._last_data = t
@@ -305,13 +313,16 @@ class Recorder:
                     continue
                 w.sync_if_due()
                 self._poll_stdin(now)
+                if self.tap is not None:
+                    for m in self.tap.messages():
+                        self._say(m)
                 if countdown_at is not None:
                     left = int(countdown_at - now + 0.999)
                     if left != last_count and left > 0:
                         self._say(f"calibration pose in {left} ...")
                         last_count = left
                     if now >= countdown_at:
-                        w.marker(now, "calibration", "countdown")
+                        self._mark(now, "calibration", "countdown")
                         self.calibrations += 1
                         self._say("calibration pose marked (countdown)")
                         countdown_at = None
@@ -334,9 +345,14 @@ class Recorder:
         self._say(self.format_summary(summary))
         return summary
 
+    def _mark(self, t: float, kind: str, text: str) -> None:
+        self.writer.marker(t, kind, text)
+        if self.tap is not None:
+            self.tap.marker(t, kind, text)
+
     def _lost(self, now: float, kind: str, text: str) -> None:
         self.gaps += 1
-        self.writer.marker(now, "gap", text)
+        self._mark(now, "gap", text)
         self.writer.sync()
         self._say(f"{self.cfg.port}: {text}; marked a gap, reconnecting ...")
         if self.dev is not None:
@@ -360,7 +376,7 @@ class Recorder:
                 continue
             self.reconnects += 1
             now = time.monotonic()
-            self.writer.marker(now, "reconnect", f"reconnected to {self.cfg.port}")
+            self._mark(now, "reconnect", f"reconnected to {self.cfg.port}")
             self._say(f"{self.cfg.port}: reconnected, streaming again")
             return True
         return False

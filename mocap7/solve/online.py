@@ -46,7 +46,7 @@ from ..errors import CalibrationError, DataError, Mocap7Error
 from ..take.streams import SensorStreams
 from . import body_ik
 from . import clean as CL
-from .calibrate import Calibration, calibrate
+from .calibrate import FIT_TRUST_SIGMA, Calibration, calibrate
 from .causal import (
     CausalClean,
     FixedLagSmoother,
@@ -109,6 +109,10 @@ class _Buffer:
         self.frames -= k
 
 
+class NoHold(CalibrationError):
+    """No calibration hold in the frames so far: the solver waits (not a problem to report)."""
+
+
 def calibrate_buffer(streams: SensorStreams, character, opts: SolveOptions, near: int | None = None,
                      trust_mark: bool = True):
     """The batch calibration of buffered raw frames: clean, the hold (the one
@@ -127,10 +131,13 @@ def calibrate_buffer(streams: SensorStreams, character, opts: SolveOptions, near
     chest_ok = "chest" in cs.sites and "chest" not in dead
     if near is not None:
         near = cs.markers[0][0]
-    window, _ = calibration_window(cs, replace(opts, calibration="marker" if near is not None else "auto"))
+    try:
+        window, _ = calibration_window(cs, replace(opts, calibration="marker" if near is not None else "auto"))
+    except CalibrationError:
+        raise NoHold("no still hold yet") from None
     if near is not None and not trust_mark and window == (near, min(cs.frames, near + int(round(cs.rate_hz)))):
         # (pipeline.calibration_window's word for "no still hold at the mark")
-        raise CalibrationError("no still hold since the Enter mark yet")
+        raise NoHold("no still hold since the Enter mark yet")
     return calibrate(cs, character, window, chest_ok), window, cs.frames, chest_ok
 
 
@@ -164,16 +171,21 @@ def mix_calibrations(a: Calibration, b: Calibration, f: float) -> Calibration:
                    mount_off=(1 - f) * a.mount_off + f * b.mount_off, ratios=ratios)
 
 
+def check_sites(sites) -> None:
+    """DataError unless the sites hold every sensor the solve needs."""
+    for s in REQUIRED_SITES:
+        if s not in sites:
+            raise DataError(f"no {s} sensor among the sites ({', '.join(sites)}); the live solve "
+                            f"needs {', '.join(REQUIRED_SITES)} (chest optional)")
+
+
 class OnlineSolver:
     """See the module docstring. pose: what the status asks for ("T-pose")."""
 
     def __init__(self, character, sites, rate_hz: float, full_scale_m: float, opts: SolveOptions | None = None,
                  calibrate_async=None, pose: str = "T-pose"):
         self.sites = tuple(sites)
-        for s in REQUIRED_SITES:
-            if s not in self.sites:
-                raise DataError(f"no {s} sensor among the sites ({', '.join(self.sites)}); the live solve "
-                                f"needs {', '.join(REQUIRED_SITES)} (chest optional)")
+        check_sites(self.sites)
         self.character = character
         self.rate = float(rate_hz)
         self.full_scale_m = float(full_scale_m)
@@ -325,7 +337,12 @@ class OnlineSolver:
     def _finished(self, fut, kind, first) -> None:
         try:
             cal, (a, b), frames, chest_ok = fut.result()
+        except NoHold:
+            self.problem = ""
+            return
         except Mocap7Error as e:
+            if str(e) != self.problem:
+                self.messages.append(f"cannot calibrate yet: {e}")
             self.problem = str(e)
             return
         self.problem = ""
@@ -343,9 +360,13 @@ class OnlineSolver:
             self.refining = True
             self.buf.keep_from(hold[0] - int(PRE_HOLD_S * self.rate))
             self.calibrations += 1
+            fit = cal.actor.get("fit_rms_sigma", 0.0)
             self.messages.append(f"calibrated on the {self.pose} held from frame {hold[0]} to {hold[1]} "
-                                 f"({(hold[1] - hold[0]) / self.rate:.1f} s; fit "
-                                 f"{cal.actor.get('fit_rms_sigma', 0.0):.1f} sigma)")
+                                 f"({(hold[1] - hold[0]) / self.rate:.1f} s; strap sites fit {fit:.1f} sigma)")
+            if fit > FIT_TRUST_SIGMA:
+                self.messages.append("the pose fits poorly (a loose strap, a swapped bird, a moving or far hold?): "
+                                     "the character's own proportions are used; hold still, arms out, within "
+                                     "2 m of the transmitter and press Enter to calibrate again")
         else:
             self.refinements += 1
         if self.cal is None:
