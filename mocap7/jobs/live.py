@@ -345,8 +345,9 @@ class SolverLoop:
 
     # ------------------------------------------------------------ messages
     def handle(self, msgs) -> None:
-        if self.threads and self.pool is None:
+        if self.threads and self.pool is None and any(m[0] == "data" for m in msgs):
             self.pool = _calibration_pool()
+            self.threads = self.pool is not None
         block = []
         now = time.monotonic()
         for kind, t, payload in msgs:
@@ -384,7 +385,7 @@ class SolverLoop:
         for s in self.sinks:
             self._call(s, "close")
         if self.pool is not None:
-            self.pool.shutdown(wait=False, cancel_futures=True)
+            self.pool.shutdown(wait=True, cancel_futures=True)
         return self.stats()
 
     # ------------------------------------------------------------ inner
@@ -521,11 +522,28 @@ class SolverLoop:
 
 
 def _calibration_pool():
-    """One worker process for the calibrations, forked now (while this process has no thread)."""
+    """One worker process for the calibrations, forked now (while this process
+    has no thread); None if it cannot be had (then they run in place)."""
     from concurrent.futures import ProcessPoolExecutor
-    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"))
-    pool.submit(_warm).result()
+    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"), initializer=_orphan_guard,
+                               initargs=(os.getpid(),))
+    try:
+        pool.submit(_warm).result(timeout=10.0)
+    except Exception:
+        pool.shutdown(wait=False, cancel_futures=True)
+        return None
     return pool
+
+
+def _orphan_guard(parent: int) -> None:
+    """A worker ends with the process that made it (Linux: the parent-death signal)."""
+    try:
+        import ctypes
+        ctypes.CDLL(None).prctl(1, signal.SIGKILL)      # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent:
+        os._exit(0)
 
 
 def _warm() -> None:

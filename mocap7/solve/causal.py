@@ -376,7 +376,7 @@ class FixedLagSmoother:
         if n == 0:
             return now[:0]
         if before is None:
-            before = np.concatenate([now[:0] if self.hist is None else self.hist[-1:], now[:-1]])
+            before = np.concatenate([now[:1] if self.hist is None else self.hist[-1:], now[:-1]])
         if self.hist is None:
             self.hist = np.repeat(now[:1], len(self.h) - 1, axis=0)
         else:
@@ -415,13 +415,14 @@ CONTACT_BLEND_S = 0.1      # the blend in and out
 CONTACT_DRIFT_S = 1.0      # a longer contact follows the ankle's mean over this long (targets.FOOT_DRIFT_S)
 CONTACT_LOW_S = 10.0       # the low level: the 5th percentile of the ankle's height over this long
 CONTACT_FRAMES = 2         # frames in a row that start or end a contact
+CONTACT_SPAN_S = 0.03      # the speed is taken over this long (a frame's step alone is mostly noise at 100 Hz)
 
 
 class FootContacts:
     """The feet's contacts as they happen: pin a planted ankle target,
     release it smoothly (targets.foot_lock, made causal).
 
-    Planted: speed below CONTACT_SPEED and height within CONTACT_HEIGHT of
+    Planted: speed (over CONTACT_SPAN_S) below CONTACT_SPEED and height within CONTACT_HEIGHT of
     the foot's low level (the 5th percentile of its heights over the last
     CONTACT_LOW_S, starting from the calibration hold's). A contact starts
     and ends after CONTACT_FRAMES frames in a row (the batch's majority of
@@ -442,7 +443,8 @@ class FootContacts:
         self.heights = np.tile(low, (H, 1))          # ring of the last heights (H, A)
         self.hi = 0
         self.low = low.copy()
-        self.prev = None
+        self.span = max(int(round(CONTACT_SPAN_S * self.rate)), 1)
+        self.past: list = []                          # the last `span` positions, oldest first
         self.streak = np.zeros(A, dtype=int)          # frames in a row planted (+) or not (-)
         self.on = np.zeros(A, dtype=bool)
         self.anchor = np.zeros((A, 3))
@@ -453,7 +455,7 @@ class FootContacts:
 
     def reset(self) -> None:
         """The stream broke: no contact, no speed across the break."""
-        self.prev = None
+        self.past = []
         self.streak[:] = 0
         self.on[:] = False
         self.w[:] = 0.0
@@ -470,8 +472,10 @@ class FootContacts:
         self.hi = (self.hi + 1) % len(self.heights)
         if self.hi % 8 == 0:
             self.low = np.percentile(self.heights, 5, axis=0)
-        v = np.zeros(len(p)) if self.prev is None else Q.norm(p - self.prev) * self.rate
-        self.prev = p.copy()
+        v = Q.norm(p - self.past[0]) * (self.rate / len(self.past)) if self.past else np.zeros(len(p))
+        self.past.append(p.copy())
+        if len(self.past) > self.span:
+            self.past.pop(0)
         planted = (v < CONTACT_SPEED) & (p[:, 1] < self.low + CONTACT_HEIGHT)
         self.streak = np.where(planted, np.maximum(self.streak, 0) + 1, np.minimum(self.streak, 0) - 1)
         start = ~self.on & (self.streak >= CONTACT_FRAMES)
