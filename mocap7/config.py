@@ -5,9 +5,9 @@ A flat TOML table; every key is optional:
     port = "/dev/ttyUSB0"          # record, live
     baud = 115200                  # record, live
     map = ["hip", "chest", "head", "left_hand", "right_hand", "left_foot", "right_foot"]
-                                   # record, import (a list or "hip,chest,...")
-    full_scale = 144               # record, import: 36, 72 or 144 inches
-    hemisphere = "forward"         # record, import
+                                   # record, live, import (a list or "hip,chest,...")
+    full_scale = 144               # record, live, import: 36, 72 or 144 inches
+    hemisphere = "forward"         # record, live, import
     character = "hero.bvh"         # solve, live: a file (relative to the config file) or "default"
     format = "bvh"                 # solve: bvh, glb or gltf
 

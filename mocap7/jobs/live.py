@@ -456,6 +456,8 @@ class SolverLoop:
         return True
 
     def _send(self, solved, newest: float | None = None) -> None:
+        """Solved frames to the sinks; newest: the arrival of the frame that let them
+        be solved (None: flushed at the end of a stretch, not timed)."""
         if solved is None:
             return
         if self.in_gap:
@@ -468,8 +470,8 @@ class SolverLoop:
             for s in self.sinks:
                 self._call(s, "send", solved.rotations[i], solved.translations[i], tt)
         now = time.monotonic()
-        self.lat_e2e.extend((now - solved.arrival).tolist())
         if newest is not None:
+            self.lat_e2e.extend((now - solved.arrival).tolist())
             self.lat_solver.append(now - newest)
         if self.first_solved is None and len(solved.index):
             self.first_solved = int(solved.index[0]) + self.offset
