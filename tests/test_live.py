@@ -3,8 +3,9 @@ shipped takes, the log checked as `record`'s is (tests/test_record.py), the
 stream read off stdout, kill -9, a stalled solver, a vanishing port, bad options."""
 from __future__ import annotations
 
-import importlib.util
 import json
+import re
+import socket
 import os
 import signal
 import subprocess
@@ -180,7 +181,7 @@ def test_enter_marks_the_log_and_recalibrates(emu, tmp_path):
 
 # ------------------------------------------------------------------ bad options: one line, before the port
 @pytest.mark.parametrize("args, text", [
-    (["--vmc", "nohost"], "--vmc nohost"),
+    (["--vmc", "nohost"], "--vmc nohost: expected HOST:PORT"),
     (["--bvh", "ftp://x"], "--bvh ftp://x: expected - (stdout) or tcp://HOST:PORT"),
     ([], "nothing to stream: give --vmc HOST:PORT and/or --bvh"),
     (["--bvh", "-", "--birds", "5", "--map", "hip,chest,head,left_foot,right_foot"],
@@ -213,7 +214,6 @@ def test_no_such_port_is_records_error(tmp_path):
     assert not out.exists()
 
 
-@pytest.mark.skipif(importlib.util.find_spec("mocap7.export.vmc") is None, reason="no VMC sender in this build")
 def test_an_unreachable_vmc_host_is_said_once_and_the_take_goes_on(emu, tmp_path):
     src = walk_bytes()
     e = emu(src, rate_hz=30, loop=True)
@@ -222,3 +222,33 @@ def test_an_unreachable_vmc_host_is_said_once_and_the_take_goes_on(emu, tmp_path
     assert rc == 0, err
     assert m7log.read_streams(str(out)).meta["log_stats"]["clean_close"]
     assert sum("127.0.0.1:9" in ln for ln in err.splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_a_tcp_client_leaves_and_the_others_and_the_take_go_on(emu, tmp_path):
+    src = walk_bytes()
+    e = emu(src, rate_hz=30, loop=True)
+    out = tmp_path / "c.m7"
+    p = live("--port", e.path, "-o", str(out), "--bvh", "tcp://127.0.0.1:0", "--duration", "6", wait=False)
+    line = p.stderr.readline().decode()
+    while "BVH stream on" not in line:
+        assert line, "no stream address said"
+        line = p.stderr.readline().decode()
+    host, port = re.search(r"tcp://([\d.]+):(\d+)", line).groups()
+    a, b = (socket.create_connection((host, int(port)), timeout=10) for _ in range(2))
+    got = {a: b"", b: b""}
+    deadline = time.monotonic() + 15
+    while got[a].count(b"\n") < 200 and time.monotonic() < deadline:     # the hierarchy, then the frames
+        got[a] += a.recv(65536)
+    a.close()                                                           # one client leaves
+    while True:
+        chunk = b.recv(65536)
+        if not chunk:
+            break
+        got[b] += chunk
+    _, err = p.communicate(timeout=30)
+    assert p.returncode == 0, err
+    s = m7log.read_streams(str(out))
+    assert s.meta["log_stats"]["clean_close"]
+    lines = motion_lines(got[b])
+    assert len(lines) > 60 and all(len(ln.split()) == channels(got[b]) for ln in lines[:-1])

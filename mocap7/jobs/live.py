@@ -52,7 +52,7 @@ QUEUE_ITEMS = 2000            # chunks the tap holds for the solver (about 10 s 
 STATUS_EVERY_S = 0.25         # the solver's status to the recorder
 MAX_BEHIND_S = 0.5            # frames older than this when the solver gets to them are dropped
 SILENT_S = 0.5                # no data this long: the streams are told there is a gap
-RATE_PROBE_S = 1.0            # without --rate, the rate is measured over the first frames for this long
+RATE_PROBE_S = 1.5            # without --rate, the rate is measured over the first frames for this long
 END_WAIT_S = 5.0              # at the end, how long the solver may take to finish its streams
 STALL_ENV = "MOCAP7_LIVE_STALL"   # tests: the solver sleeps this many seconds once, after its first data
 
@@ -104,72 +104,15 @@ def solve_options(opts, pose: str):
 
 
 def make_sinks(ls: LiveSettings, character, warn) -> list:
-    """The sinks of --vmc and --bvh (their own errors for bad specs: one line)."""
+    """The sinks of --vmc and --bvh (mocap7.export; a bad spec is their one-line UsageError)."""
+    from ..export.bvh_stream import open_bvh
+    from ..export.vmc import open_vmc
     sinks = []
     if ls.vmc:
-        try:
-            from ..export.vmc import open_vmc
-        except ImportError:
-            raise UsageError(f"--vmc {ls.vmc}: this build has no VMC sender (mocap7.export.vmc)") from None
         sinks.append(open_vmc(ls.vmc, character, on_warning=warn))
     if ls.bvh:
-        try:
-            from ..export.bvh_stream import open_bvh
-        except ImportError:
-            open_bvh = _open_bvh_lines
         sinks.append(open_bvh(ls.bvh, character, on_warning=warn))
     return sinks + list(ls.sinks)
-
-
-def _open_bvh_lines(spec, character, on_warning=None):
-    """`--bvh -` without mocap7.export.bvh_stream: the hierarchy and one line a frame on stdout."""
-    if (spec or "").strip() != "-":
-        if isinstance(spec, str) and spec.strip().lower().startswith("tcp://"):
-            raise UsageError(f"--bvh {spec}: this build streams BVH to stdout only (--bvh -)")
-        raise UsageError(f"--bvh {spec}: expected - (stdout) or tcp://HOST:PORT (e.g. tcp://127.0.0.1:7001)")
-    return BvhLines(character, sys.stdout.buffer, on_warning)
-
-
-class BvhLines:
-    """A plain BVH stream to a binary file object: the hierarchy with
-    "Frames: 0" (unknown), then one motion line per frame, flushed; a closed
-    reader ends it quietly (said once). The sink protocol: open / send / gap
-    / poll / close. (Stands in for mocap7.export.bvh_stream where that is
-    missing.)"""
-
-    def __init__(self, character, out, on_warning=None):
-        self.skel = character.skeleton
-        self.out = out
-        self.warn = on_warning or (lambda m: None)
-        self.dead = False
-
-    def _write(self, b: bytes) -> None:
-        if self.dead:
-            return
-        try:
-            self.out.write(b)
-            self.out.flush()
-        except (BrokenPipeError, OSError) as e:
-            self.dead = True
-            self.warn(f"bvh stream: {getattr(e, 'strerror', None) or e}: the stream ended (the take goes on)")
-
-    def open(self, frame_time: float) -> None:
-        from ..formats import bvh
-        self._write(bvh.dumps_header(self.skel, 0, frame_time))
-
-    def send(self, rotations, translations, t: float) -> None:
-        from ..formats import bvh
-        v = bvh.local_to_channels(self.skel, rotations[None], translations[None])
-        self._write(bvh.format_table(v, 4))
-
-    def gap(self, on: bool) -> None:
-        pass
-
-    def poll(self) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
 
 
 # ---------------------------------------------------------------- the tap (recorder side)
@@ -443,7 +386,8 @@ class SolverLoop:
             n = len(t)
             if t[-1] - t[0] < RATE_PROBE_S or n < 10:
                 return False
-            self.rate = round((n - 1) / (t[-1] - t[0]), 1)
+            # frames of one read share its stamp: the slope of the stamps over the frame numbers
+            self.rate = round(1.0 / np.polyfit(np.arange(n), t, 1)[0], 1)
             self.out("say", f"the flock runs at {self.rate:g} Hz (measured)")
         submit = self.pool.submit if self.pool is not None else None
         self.solver = OnlineSolver(self.character, self.sites, self.rate, self.fs_in * INCH, self.opts,
@@ -615,6 +559,10 @@ def run_live(ls: LiveSettings, character, status=None, stdin=None) -> dict:
     loop = SolverLoop(character, cfg.sites, cfg.birds, cfg.full_scale_in, cfg.rate_hz, opts, words, [],
                       out=lambda kind, value: _tell(back_w, kind, value))
     loop.sinks = make_sinks(ls, character, loop.warn)
+    for sink in loop.sinks:
+        if getattr(sink, "url", None) and status is not None:
+            status.write(f"live: BVH stream on {sink.url} (clients connect there)\n")
+            status.flush()
     proc = ctx.Process(target=_child, args=(data_r, data_w, back_r, back_w, loop, os.getpid()),
                        name="mocap7-live-solver")
     proc.start()

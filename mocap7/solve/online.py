@@ -46,6 +46,7 @@ from ..errors import CalibrationError, DataError, Mocap7Error
 from ..take.streams import SensorStreams
 from . import body_ik
 from . import clean as CL
+from . import retarget as RT
 from .calibrate import FIT_TRUST_SIGMA, Calibration, calibrate
 from .causal import (
     CausalClean,
@@ -113,11 +114,13 @@ class NoHold(CalibrationError):
     """No calibration hold in the frames so far: the solver waits (not a problem to report)."""
 
 
-def calibrate_buffer(streams: SensorStreams, character, opts: SolveOptions, near: int | None = None,
-                     trust_mark: bool = True):
+def calibrate_buffer(streams: SensorStreams, template, opts: SolveOptions, near: int | None = None,
+                     trust_mark: bool = True, own_body: bool = True):
     """The batch calibration of buffered raw frames: clean, the hold (the one
     at or just after frame `near` of the buffer if given, else the longest),
-    calibrate. Without a still hold at the mark the batch takes the second
+    calibrate the actor as the batch solve does (template:
+    retarget.actor_template of the character; own_body: it is the character
+    itself). Without a still hold at the mark the batch takes the second
     after it (the operator's word): only with trust_mark. Returns
     (Calibration, (a, b) the hold in buffer frames, the cleaned streams'
     frame count, chest_ok); CalibrationError when there is no hold (yet)."""
@@ -138,7 +141,7 @@ def calibrate_buffer(streams: SensorStreams, character, opts: SolveOptions, near
     if near is not None and not trust_mark and window == (near, min(cs.frames, near + int(round(cs.rate_hz)))):
         # (pipeline.calibration_window's word for "no still hold at the mark")
         raise NoHold("no still hold since the Enter mark yet")
-    return calibrate(cs, character, window, chest_ok), window, cs.frames, chest_ok
+    return calibrate(cs, template, window, chest_ok, own_body=own_body), window, cs.frames, chest_ok
 
 
 class _Now:
@@ -171,6 +174,28 @@ def mix_calibrations(a: Calibration, b: Calibration, f: float) -> Calibration:
                    mount_off=(1 - f) * a.mount_off + f * b.mount_off, ratios=ratios)
 
 
+def fixed_tpose(character):
+    """The character as it is, its T-pose's forward kinematics made once
+    (read-only): the live solve puts every block of frames through the
+    retarget, which reads it many times a call (the batch once a take).
+    A shallow copy: the skeleton, roles and T-pose are the character's."""
+    c = replace(character)
+    c.tpose_fk = _Made(character.tpose_fk())
+    return c
+
+
+class _Made:
+    """A result made once, read-only (picklable: the calibrations' process gets it)."""
+
+    def __init__(self, value):
+        for a in value:
+            a.flags.writeable = False
+        self.value = value
+
+    def __call__(self):
+        return self.value
+
+
 def check_sites(sites) -> None:
     """DataError unless the sites hold every sensor the solve needs."""
     for s in REQUIRED_SITES:
@@ -186,7 +211,7 @@ class OnlineSolver:
                  calibrate_async=None, pose: str = "T-pose"):
         self.sites = tuple(sites)
         check_sites(self.sites)
-        self.character = character
+        self.character = fixed_tpose(character)
         self.rate = float(rate_hz)
         self.full_scale_m = float(full_scale_m)
         opts = opts or SolveOptions()
@@ -197,7 +222,10 @@ class OnlineSolver:
         self.lag = smoothing_lag(self.rate)
         self.clean = CausalClean(self.sites, self.rate, full_scale_m)
         self.smooth = FixedLagSmoother(smoothing_kernel(self.rate, self.lag), self.lag)
-        self.tpose = tpose_m(character)
+        # as the batch solve: the IK on the actor model, then onto the character (retarget.py)
+        self.template = RT.actor_template(self.character)
+        self.actor = None
+        self.tpose = None
         self.frames = 0                       # frames pushed
         self.solved = 0
         self.arrivals: list = []              # arrival times of the frames the smoother still holds
@@ -274,13 +302,15 @@ class OnlineSolver:
         cal = self._current_cal(m)
         wpos, wquat = cal.to_world(x[..., :3], Q.normalize(x[..., 3:]))
         tg = dict(self.consts, wpos=wpos, wquat=wquat)
-        r_leg = cal.ratios.get("leg", 1.0)
         feet = sensor_bones(cal, wpos, wquat, ["left_foot", "right_foot"])
-        ank = np.stack([feet["left_foot"][1], feet["right_foot"][1]], axis=1) / r_leg
+        ank = np.stack([feet["left_foot"][1], feet["right_foot"][1]], axis=1)
         if self.foot_lock:
             ank = self.contacts.push(ank)
         tg["p_left_ankle"], tg["p_right_ankle"] = ank[:, 0], ank[:, 1]
-        rot, trans, _ = body_ik.ik_block(self.character, cal, tg, self.opts, self.chest_ok, self.tpose)
+        rot, trans, _ = body_ik.ik_block(self.actor, cal, tg, self.opts, self.chest_ok, self.tpose)
+        if self.actor is not self.character:
+            # (its feet are kept on the floor, not pinned over contacts: those the batch sees whole)
+            rot, trans, _ = RT.retarget(self.actor, self.character, rot, trans, {}, self.rate, self.opts)
         self.solved += m
         return Solved(idx, arr, rot, trans)
 
@@ -331,8 +361,8 @@ class OnlineSolver:
 
     def _start(self, near, kind) -> None:
         trust = near is not None and kind == "hold" and self.frames - self.mark_at > MARK_WAIT_S * self.rate
-        self.job = (self.run_async(calibrate_buffer, self._streams(), self.character, self.opts, near, trust),
-                    kind, self.buf.first)
+        self.job = (self.run_async(calibrate_buffer, self._streams(), self.template, self.opts, near, trust,
+                                   self.template is self.character), kind, self.buf.first)
 
     def _finished(self, fut, kind, first) -> None:
         try:
@@ -369,25 +399,35 @@ class OnlineSolver:
                                      "2 m of the transmitter and press Enter to calibrate again")
         else:
             self.refinements += 1
+        self._actor(cal)
         if self.cal is None:
             self.cal = cal
             self._first_calibration(cal)
         else:
             self.cal_from, self.cal_to, self.blend_at = self.cal, cal, self.solved
 
-    def _first_calibration(self, cal: Calibration) -> None:
-        t, p, q, v = self.buf.arrays()
-        self.consts = {k: val for k, val in sensor_targets(self.character, cal, np.zeros((2, len(self.sites), 3)),
-                                                          np.tile(Q.IDENTITY, (2, len(self.sites), 1)), self.rate,
-                                                          self.opts, self.chest_ok, {}).items()
+    def _actor(self, cal: Calibration) -> None:
+        """The actor model of a calibration's ratios, and what the IK reads off it."""
+        actor = RT.actor_model(self.template, cal.ratios)
+        if actor is not self.template:
+            actor = fixed_tpose(actor)
+        if self.actor is not None and actor.skeleton.offsets.shape == self.actor.skeleton.offsets.shape \
+                and np.array_equal(actor.skeleton.offsets, self.actor.skeleton.offsets):
+            return
+        self.actor = actor
+        self.tpose = tpose_m(actor)
+        S = len(self.sites)
+        self.consts = {k: val for k, val in sensor_targets(actor, cal, np.zeros((2, S, 3)), np.tile(Q.IDENTITY, (2, S, 1)),
+                                                          self.rate, self.opts, self.chest_ok, {}).items()
                        if k.startswith(("pts_", "hinge_"))}
+
+    def _first_calibration(self, cal: Calibration) -> None:
         # the feet's low level: the ankles' height in the hold
         a, b = self.hold[0] - self.buf.first, self.hold[1] - self.buf.first
         cs, _, _ = CL.clean(self._streams().slice(max(a, 0), max(b, a + 2)), smooth_hz=None)
         wpos, wquat = cal.to_world(cs.pos, cs.quat)
         feet = sensor_bones(cal, wpos, wquat, ["left_foot", "right_foot"])
-        r_leg = cal.ratios.get("leg", 1.0)
-        low = np.array([np.median(feet[f][1][:, 1]) for f in ("left_foot", "right_foot")]) / r_leg
+        low = np.array([np.median(feet[f][1][:, 1]) for f in ("left_foot", "right_foot")])
         self.contacts = FootContacts(self.rate, low)
 
     # ------------------------------------------------------------ state
