@@ -46,21 +46,27 @@ def _row(e: dict) -> dict:
     return {k: (None if e.get(k) is None else float(e[k])) for k in METRICS}
 
 
-def run_sim(args):
-    clip_path, noise, seed = args
-    from mocap7.character.model import character_from_skeleton
+def sim_streams(clip_path, noise, seed):
+    """(the clip, its SimResult, SensorStreams) of a clip simulated at `noise`
+    with `seed` and read back from the log, as the bench solves it."""
     from mocap7.formats import bvh
-    from mocap7.solve.options import SolveOptions
-    from mocap7.solve.pipeline import solve_streams
     from mocap7.take import m7log
-    from mocap7.truth.evaluate import evaluate
     from mocap7.truth.simulate import simulate
     clip = bvh.load(clip_path)
     sim = simulate(clip, noise=noise, seed=seed, source=os.path.basename(clip_path))
     with tempfile.TemporaryDirectory() as d:
         take = os.path.join(d, "t.m7")
         m7log.write_synthetic(take, sim.header, sim.data, sim.rate_hz, sim.markers)
-        streams = m7log.read_streams(take)
+        return clip, sim, m7log.read_streams(take)
+
+
+def run_sim(args):
+    clip_path, noise, seed = args
+    from mocap7.character.model import character_from_skeleton
+    from mocap7.solve.options import SolveOptions
+    from mocap7.solve.pipeline import solve_streams
+    from mocap7.truth.evaluate import evaluate
+    clip, sim, streams = sim_streams(clip_path, noise, seed)
     ch = character_from_skeleton(clip.skeleton, name="clip", source=clip_path, motion=clip)
     t0 = time.perf_counter()
     res = solve_streams(streams, ch, SolveOptions())

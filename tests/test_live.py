@@ -19,24 +19,10 @@ from mocap7.device import emulator
 from mocap7.take import m7log
 
 from conftest import FIXTURES
-from test_record import assert_is_prefix_run, clean_stream, one_line_error
+from test_record import assert_is_prefix_run, clean_stream, emu, one_line_error  # noqa: F401 (emu: a fixture)
 
 CLI = [sys.executable, "-m", "mocap7.cli.main"]
 WALK = str(FIXTURES / "walk_normal.m7")
-
-
-@pytest.fixture
-def emu():
-    started = []
-
-    def make(data=None, **kw):
-        e = emulator.FlockEmulator(emulator.split_frames(data), **kw).start()
-        e.source = data
-        started.append(e)
-        return e
-    yield make
-    for e in started:
-        e.stop()
 
 
 def walk_bytes():
@@ -50,6 +36,13 @@ def live(*args, stdin=subprocess.DEVNULL, wait=True, timeout=60, env=None, cmd="
         return p
     out, err = p.communicate(timeout=timeout)
     return p.returncode, out, err.decode()
+
+
+def grown(path, size: int, timeout: float = 20.0) -> None:
+    """Wait until the file at path holds `size` bytes (the recording is under way)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and (not path.exists() or path.stat().st_size < size):
+        time.sleep(0.02)
 
 
 def motion_lines(bvh: bytes) -> list[bytes]:
@@ -98,9 +91,7 @@ def test_kill_9_loses_no_more_than_record_and_ends_the_solver(emu, tmp_path):
     e = emu(src, rate_hz=100)
     out = tmp_path / "k.m7"
     p = live("--port", e.path, "-o", str(out), "--bvh", "-", wait=False)
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 20000):
-        time.sleep(0.05)
+    grown(out, 20000)
     os.kill(p.pid, signal.SIGKILL)
     p.wait(10)
     s = m7log.read_streams(str(out))
@@ -164,9 +155,7 @@ def test_enter_marks_the_log_and_recalibrates(emu, tmp_path):
     out, rep = tmp_path / "e.m7", tmp_path / "e.json"
     p = live("--port", e.path, "-o", str(out), "--bvh", "-", "--duration", "8", "--report", str(rep),
              stdin=subprocess.PIPE, wait=False)
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 2000):
-        time.sleep(0.02)
+    grown(out, 2000)
     time.sleep(len(emulator.split_frames(src)) / 60.0 + 0.2)     # into the second hold
     p.stdin.write(b"\n")
     p.stdin.flush()

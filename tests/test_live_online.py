@@ -139,24 +139,28 @@ class BrokenSink(ListSink):
         raise RuntimeError("receiver gone")
 
 
-def loop_for(ch, sinks, said=None):
+def loop_for(walk, sinks, said=None):
+    """A solver loop in this process on the walk fixture's character, its frames, a sink that keeps all."""
+    raw, truth, ch = walk
     sites = m7log.read_header(str(FIXTURES / "walk_normal.m7"))["device"]["sites"]
     out = (lambda k, v: said.append((k, v))) if said is not None else (lambda k, v: None)
-    return L.SolverLoop(ch, sites, 7, 144.0, 30.0, None, "T-pose", sinks, out, threads=False)
+    sink = ListSink()
+    loop = L.SolverLoop(ch, sites, 7, 144.0, 30.0, None, "T-pose", [*sinks, sink], out, calibrate_apart=False)
+    return loop, split_frames(raw), sink
+
+
+def feed(loop, frames, t=None):
+    """Each frame as its own message, stamped t (default: now)."""
+    for fr in frames:
+        loop.handle([("data", time.monotonic() if t is None else t, fr)])
 
 
 def test_the_solver_loop_streams_every_frame_and_says_where_the_gaps_are(walk):
-    raw, truth, ch = walk
-    frames = split_frames(raw)
-    sink, broken = ListSink(), BrokenSink()
     said = []
-    loop = loop_for(ch, [broken, sink], said)
-    now = time.monotonic()
-    for i, fr in enumerate(frames[:150]):
-        loop.handle([("data", now, fr)])
-    loop.handle([("marker", now, ("gap", "port vanished"))])
-    for fr in frames[150:]:
-        loop.handle([("data", now, fr)])
+    loop, frames, sink = loop_for(walk, [BrokenSink()], said)
+    feed(loop, frames[:150])
+    loop.handle([("marker", time.monotonic(), ("gap", "port vanished"))])
+    feed(loop, frames[150:])
     st = loop.finish()
     ev = sink.events
     assert ev[0] == ("open", pytest.approx(1 / 30.0)) and ev[-1] == ("close",)
@@ -171,17 +175,11 @@ def test_the_solver_loop_streams_every_frame_and_says_where_the_gaps_are(walk):
 
 
 def test_the_solver_loop_drops_what_is_too_old_and_the_time_jumps(walk):
-    raw, truth, ch = walk
-    frames = split_frames(raw)
-    sink = ListSink()
-    loop = loop_for(ch, [sink])
-    now = time.monotonic()
-    for fr in frames[:100]:
-        loop.handle([("data", time.monotonic(), fr)])
+    loop, frames, sink = loop_for(walk, [])
+    feed(loop, frames[:100])
     # 30 frames that waited 2 s in the queue (the solver stalled): all but the newest dropped
-    loop.handle([("data", now - 2.0, fr) for fr in frames[100:130]])
-    for fr in frames[130:]:
-        loop.handle([("data", time.monotonic(), fr)])
+    loop.handle([("data", time.monotonic() - 2.0, fr) for fr in frames[100:130]])
+    feed(loop, frames[130:])
     st = loop.finish()
     assert st["frames_dropped"] == 29
     t = np.array(sink.sends())
@@ -190,17 +188,12 @@ def test_the_solver_loop_drops_what_is_too_old_and_the_time_jumps(walk):
 
 
 def test_a_silence_is_a_gap_for_the_streams(walk):
-    raw, truth, ch = walk
-    frames = split_frames(raw)
-    sink = ListSink()
-    loop = loop_for(ch, [sink])
+    loop, frames, sink = loop_for(walk, [])
     t0 = time.monotonic()
-    for fr in frames[:120]:
-        loop.handle([("data", t0, fr)])
+    feed(loop, frames[:120], t0)
     loop.idle(now=t0 + 0.2)
     assert ("gap", True) not in sink.events
     loop.idle(now=t0 + L.SILENT_S + 0.1)
     assert sink.events[-1] == ("gap", True)
-    loop.handle([("data", t0 + 1.0, frames[120])])
-    loop.handle([("data", t0 + 1.0, frames[121])])
+    feed(loop, frames[120:122], t0 + 1.0)
     assert ("gap", False) in sink.events

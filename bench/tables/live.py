@@ -54,37 +54,24 @@ def _both(streams, raw, ch, truth, rate):
 
 def run_sim(args):
     clip_path, seed = args
+    from accuracy import sim_streams              # bench/accuracy.py (bench/ is on the path)
     from mocap7.character.model import character_from_skeleton
-    from mocap7.formats import bvh
-    from mocap7.take import m7log
-    from mocap7.truth.simulate import simulate
-    clip = bvh.load(clip_path)
-    sim = simulate(clip, noise="realistic", seed=seed, source=os.path.basename(clip_path))
-    with tempfile.TemporaryDirectory() as d:
-        take = os.path.join(d, "t.m7")
-        m7log.write_synthetic(take, sim.header, sim.data, sim.rate_hz, sim.markers)
-        streams = m7log.read_streams(take)
-        raw = m7log.read_raw(take)[1]
+    clip, sim, streams = sim_streams(clip_path, "realistic", seed)
     ch = character_from_skeleton(clip.skeleton, name="clip", source=clip_path, motion=clip)
-    return _both(streams, raw, ch, sim.truth, sim.rate_hz)
+    return _both(streams, sim.data, ch, sim.truth, sim.rate_hz)
 
 
 def run_capture(args):
     base, = args
+    from accuracy import capture_streams
     from mocap7.character.model import character_from_skeleton
-    from mocap7.formats import bvh
-    from mocap7.take import importer, m7log
-    meta = json.load(open(base + ".json"))
-    truth = bvh.load(base + ".truth.bvh")
-    with tempfile.TemporaryDirectory() as d:
-        take = os.path.join(d, "t.m7")
-        importer.import_fob(base + ".fob", take, rate_hz=meta["rate_hz"], birds=meta["birds"],
-                            full_scale_in=meta["full_scale_in"], sites=meta["sites"])
-        streams = m7log.read_streams(take)
+    truth, streams = capture_streams(base)
     with open(base + ".fob", "rb") as f:
         raw = f.read()
+    with open(base + ".json") as f:
+        rate = float(json.load(f)["rate_hz"])
     ch = character_from_skeleton(truth.skeleton, name="truth", source=base, motion=truth)
-    return _both(streams, raw, ch, truth, float(meta["rate_hz"]))
+    return _both(streams, raw, ch, truth, rate)
 
 
 def _streamed_motion(text: bytes, first: int, frames: int):

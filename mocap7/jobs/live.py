@@ -11,9 +11,12 @@ Two processes (the recorder's threads and the solver never share a GIL):
     decodes the bytes (fob.Decoder), runs the causal solve
     (mocap7.solve.online) and hands each solved frame to the sinks (open /
     send / gap / poll / close: the VMC sender and the BVH stream of
-    mocap7.export). Calibrations run in a thread of their own there. It
-    tells this process how it is doing (the status line's live part, lines
-    to say) and, at the end, its counters and latencies.
+    mocap7.export). Calibrations run in a worker process of its own (made
+    at the first data, ended with it). It tells this process how it is
+    doing (the status line's live part, lines to say) and, at the end, its
+    counters and latencies.
+(Measured and dropped: the tap fed from the port's reader thread instead of
+after the log write: the handover's p99 went from 19-24 to 30-40 ms.)
 The log never waits for the solver: a solver that stalls or falls behind
 loses frames of the stream (frames older than MAX_BEHIND_S when it gets to
 them are dropped, counted), never of the take. A solver that fails says so
@@ -34,7 +37,6 @@ import multiprocessing
 import os
 import queue
 import signal
-import sys
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -42,7 +44,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .. import quat as Q
-from ..errors import Mocap7Error, OutputError, UsageError
+from ..errors import OutputError, UsageError
 from ..fileio import atomic_output, check_output_path
 from ..formats import fob
 from ..skeleton import Motion
@@ -249,8 +251,8 @@ class SolverLoop:
     sends to the recorder's side; sinks get the solved frames."""
 
     def __init__(self, character, sites, birds: int, full_scale_in: float, rate_hz: float | None, opts,
-                 pose_words: str, sinks, out, threads: bool = True):
-        """threads: calibrate in a process of its own (made at the first
+                 pose_words: str, sinks, out, calibrate_apart: bool = True):
+        """calibrate_apart: calibrate in a process of its own (made at the first
         message: a calibration holds the interpreter for tens of ms, which in
         a thread would hold the frames up); False: in place."""
         self.character = character
@@ -265,7 +267,7 @@ class SolverLoop:
         self.dec = FrameDecoder(birds, full_scale_in)
         self.frame_bytes = fob.RECORD_BYTES * birds
         self.pool = None
-        self.threads = threads
+        self.apart = calibrate_apart
         self.solver = None
         self.probe: list = []                 # frames before the rate is known: (t, pos, quat, valid)
         self.marks_early = 0
@@ -288,9 +290,9 @@ class SolverLoop:
 
     # ------------------------------------------------------------ messages
     def handle(self, msgs) -> None:
-        if self.threads and self.pool is None and any(m[0] == "data" for m in msgs):
+        if self.apart and self.pool is None and any(m[0] == "data" for m in msgs):
             self.pool = _calibration_pool()
-            self.threads = self.pool is not None
+            self.apart = self.pool is not None
         block = []
         now = time.monotonic()
         for kind, t, payload in msgs:
