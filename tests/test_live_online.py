@@ -197,3 +197,20 @@ def test_a_silence_is_a_gap_for_the_streams(walk):
     assert sink.events[-1] == ("gap", True)
     feed(loop, frames[120:122], t0 + 1.0)
     assert ("gap", False) in sink.events
+
+
+def test_onto_another_character_the_pose_carries_over_and_the_feet_stay_on_the_floor(walk):
+    from mocap7.character.model import default_character
+    from mocap7.skeleton import fk
+    from mocap7.truth.evaluate import evaluate_retarget
+    raw, truth, _ = walk
+    ch = default_character()
+    m, solver = L.replay(raw, ch, 30.0)
+    assert solver.actor is not solver.character              # the IK on the actor model, then the retarget
+    assert m.skeleton is ch.skeleton and np.isfinite(m.rotations).all()
+    _, p = fk(m.skeleton, m.rotations, m.translations)
+    feet = [ch.roles[r] for r in ("left_toes", "right_toes", "left_foot", "right_foot") if r in ch.roles]
+    assert p[60:, feet, 1].min() * m.skeleton.units_m > -0.01     # never through the floor (1 cm)
+    e = evaluate_retarget(m, truth)
+    off = evaluate_retarget(solve_streams(m7log.read_streams(str(FIXTURES / "walk_normal.m7")), ch).motion, truth)
+    assert e["mpsae_deg"] < off["mpsae_deg"] + 3.0                 # measured 8.0 against 6.7 deg
