@@ -43,8 +43,8 @@ def final(now, before):
 
 
 def test_smoothing_lag_is_whole_frames_of_about_20_ms():
-    assert CA.smoothing_lag(100.0) == 2
-    assert CA.smoothing_lag(30.0) == 1
+    assert CA.smoothing_lag(100.0) == 2 == CA.smoothing_lag(100.4) == CA.smoothing_lag(99.6)
+    assert CA.smoothing_lag(30.0) == 1 == CA.smoothing_lag(10.0)
     assert CA.smoothing_lag(200.0) == 4
 
 

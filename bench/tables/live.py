@@ -107,7 +107,8 @@ def run_realtime(clip_path: str, seed: int, work: str) -> dict:
     out, rep = os.path.join(work, f"{name}.live.m7"), os.path.join(work, f"{name}.live.json")
     try:
         p = subprocess.run(cli + ["live", "--port", link, "-o", out, "--force", "--bvh", "-", "--character", truth,
-                                  "--report", rep, "--duration", f"{t.frames / REALTIME_RATE + 1.0:.1f}"],
+                                  "--rate", f"{REALTIME_RATE:g}", "--report", rep,
+                                  "--duration", f"{t.frames / REALTIME_RATE + 1.0:.1f}"],
                            capture_output=True, timeout=120)
     finally:
         em.terminate()

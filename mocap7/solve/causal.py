@@ -320,7 +320,7 @@ class CausalClean:
 
 # ---------------------------------------------------------------- the smoother
 
-SMOOTH_LAG_S = 0.02       # how far the smoother looks ahead: this, rounded up to whole frames (2 at 100 Hz, 1 at 30)
+SMOOTH_LAG_S = 0.02       # how far the smoother looks ahead: this in whole frames, at least one (2 at 100 Hz, 1 at 30)
 SMOOTH_WINDOW_S = 0.2     # how far back it reaches
 SMOOTH_PASS_HZ = 3.0      # up to this it passes motion as it is (no gain, no delay: the look-ahead is the delay)
 SMOOTH_NOISE = 0.1        # the weight of its noise gain against its jerk gain
@@ -328,8 +328,9 @@ SMOOTH_PASS = 10.0        # the weight of its passband against its jerk gain
 
 
 def smoothing_lag(rate_hz: float, lag_s: float = SMOOTH_LAG_S) -> int:
-    """Frames the smoother waits for: lag_s at rate_hz, rounded up (at least 1)."""
-    return max(1, int(np.ceil(lag_s * rate_hz - 1e-9)))
+    """Frames the smoother waits for: lag_s at rate_hz to the nearest frame, at
+    least 1 (a measured 100.4 Hz is 2 frames, as 100 Hz)."""
+    return max(1, int(lag_s * rate_hz + 0.5))
 
 
 def smoothing_kernel(rate_hz: float, lag: int, window_s: float = SMOOTH_WINDOW_S) -> np.ndarray:
