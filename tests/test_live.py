@@ -59,9 +59,11 @@ def test_live_records_the_take_and_streams_the_character(emu, tmp_path):
     src = walk_bytes()
     e = emu(src, rate_hz=30, loop=True)
     out, rep = tmp_path / "t.m7", tmp_path / "r.json"
-    rc, bvh, err = live("--port", e.path, "-o", str(out), "--bvh", "-", "--duration", "6", "--report", str(rep))
+    rc, bvh, err = live("--port", e.path, "-o", str(out), "--bvh", "-", "--duration", "6", "--report", str(rep),
+                        "--vmc", "127.0.0.1:9")                 # (no VMC receiver there)
     assert rc == 0, err
     assert "Traceback" not in err
+    assert sum("127.0.0.1:9" in ln for ln in err.splitlines()) == 1    # said once, the take goes on
     # the log: exactly what `record` writes
     s = m7log.read_streams(str(out))
     st = s.meta["log_stats"]
@@ -107,12 +109,12 @@ def test_kill_9_loses_no_more_than_record_and_ends_the_solver(emu, tmp_path):
 
 @pytest.mark.slow
 def test_a_stalled_solver_does_not_stall_the_log(emu, tmp_path):
-    src = clean_stream(F=250)                   # 2.5 s at 100 Hz, then the flock goes quiet
+    src = clean_stream(F=200)                   # 2 s at 100 Hz, then the flock goes quiet
     logs = {}
-    for name, cmd, env in (("record", "record", None), ("live", "live", {"MOCAP7_LIVE_STALL": "2.0"})):
+    for name, cmd, env in (("record", "record", None), ("live", "live", {"MOCAP7_LIVE_STALL": "1.5"})):
         e = emu(src, rate_hz=100)
         out = tmp_path / f"{name}.m7"
-        args = ["--port", e.path, "-o", str(out), "--duration", "5"] + (["--bvh", "-"] if cmd == "live" else [])
+        args = ["--port", e.path, "-o", str(out), "--duration", "4"] + (["--bvh", "-"] if cmd == "live" else [])
         rc, _, err = live(*args, cmd=cmd, env=env)
         assert rc == 0, err
         logs[name] = out
@@ -203,22 +205,12 @@ def test_no_such_port_is_records_error(tmp_path):
     assert not out.exists()
 
 
-def test_an_unreachable_vmc_host_is_said_once_and_the_take_goes_on(emu, tmp_path):
-    src = walk_bytes()
-    e = emu(src, rate_hz=30, loop=True)
-    out = tmp_path / "v.m7"
-    rc, _, err = live("--port", e.path, "-o", str(out), "--vmc", "127.0.0.1:9", "--duration", "5")
-    assert rc == 0, err
-    assert m7log.read_streams(str(out)).meta["log_stats"]["clean_close"]
-    assert sum("127.0.0.1:9" in ln for ln in err.splitlines()) == 1
-
-
 @pytest.mark.slow
 def test_a_tcp_client_leaves_and_the_others_and_the_take_go_on(emu, tmp_path):
     src = walk_bytes()
     e = emu(src, rate_hz=30, loop=True)
     out = tmp_path / "c.m7"
-    p = live("--port", e.path, "-o", str(out), "--bvh", "tcp://127.0.0.1:0", "--duration", "6", wait=False)
+    p = live("--port", e.path, "-o", str(out), "--bvh", "tcp://127.0.0.1:0", "--duration", "5", wait=False)
     line = p.stderr.readline().decode()
     while "BVH stream on" not in line:
         assert line, "no stream address said"
