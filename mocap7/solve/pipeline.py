@@ -231,6 +231,30 @@ def _loose(cal, character, wpos, wquat, contacts: dict, cs, window) -> dict:
     return MT.loose_straps(D, stance, (window[1] + int(round(cs.rate_hz))) // step, cs.rate_hz / step)
 
 
+def strap_bones(cs: SensorStreams, template, cal, wpos, wquat, chest_ok: bool, pose: str, own: bool,
+                forced: dict | None = None):
+    """Straps around the wrist or the ankle ride on the forearm or the shank (mounts.py): which
+    bone each sensor rides on, read off the take after the hold, and the calibration again with
+    those that ride lower (forced: site -> bone role, given by the user). Returns (cal, wpos,
+    wquat, bones: site -> what mounts.which_bones found)."""
+    bones = MT.which_bones(cal, wpos, wquat, template, cal.joints_m, cal.window[1] + int(round(0.5 * cs.rate_hz)),
+                           cs.rate_hz)
+    lower = {s: v["bone"] for s, v in bones.items() if not v["bone"].endswith(("_hand", "_foot"))}
+    if forced is not None:
+        lower = dict(forced)
+    if lower:
+        cal = calibrate(cs, template, cal.window, chest_ok, pose, lower=lower, own_body=own, places=cal.places)
+        wpos, wquat = cal.to_world(cs.pos, cs.quat)
+    return cal, wpos, wquat, bones
+
+
+def measured_actor(actor, cal, cs: SensorStreams, wpos, wquat):
+    """What the hold cannot tell apart (the shoulders' width from the arms' length), the take
+    can (retarget.measure_shoulders). Returns (actor, its report)."""
+    hold = np.median(cs.pos[cal.window[0]:cal.window[1]], axis=0)
+    return RT.measure_shoulders(actor, cal, wpos, wquat, cs.rate_hz, hold)
+
+
 def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None = None, progress=None) -> SolveResult:
     """Solve cleaned-or-raw streams on a character. progress: optional
     callable(stage, fraction 0..1) for a progress display."""
@@ -282,15 +306,7 @@ def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None =
         else:
             cal = calibrate(cs, template, window, chest_ok, pose, own_body=own)
             wpos, wquat = cal.to_world(cs.pos, cs.quat)
-        # straps around the wrist or the ankle ride on the forearm or the shank (mounts.py)
-        bones = MT.which_bones(cal, wpos, wquat, template, cal.joints_m, window[1] + int(round(0.5 * cs.rate_hz)),
-                               cs.rate_hz)
-        lower = {s: v["bone"] for s, v in bones.items() if not v["bone"].endswith(("_hand", "_foot"))}
-        if opts.lower_bones is not None:
-            lower = dict(opts.lower_bones)
-        if lower:
-            cal = calibrate(cs, template, window, chest_ok, pose, lower=lower, own_body=own, places=cal.places)
-            wpos, wquat = cal.to_world(cs.pos, cs.quat)
+        cal, wpos, wquat, bones = strap_bones(cs, template, cal, wpos, wquat, chest_ok, pose, own, opts.lower_bones)
         actor = RT.actor_model(template, cal.ratios)
     report["sites"] = sm.as_dict()
     report["mounts"] = bones
@@ -299,10 +315,8 @@ def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None =
         notices.append(f"{sm.describe_change()}, not as the log says (read off the hold and the take; "
                        "--sites forces an order)")
     if actor is not character and chest_ok:
-        # what the hold cannot tell apart (the shoulders' width from the arms' length), the take can
         with _timed(report, "measure"):
-            hold = np.median(cs.pos[window[0]:window[1]], axis=0)
-            actor, report["actor_model"] = RT.measure_shoulders(actor, cal, wpos, wquat, cs.rate_hz, hold)
+            actor, report["actor_model"] = measured_actor(actor, cal, cs, wpos, wquat)
     report["calibration"] = dict(cal.as_dict(), window_source=how, pose=pose,
                                  window_s=[round(window[0] / cs.rate_hz, 3), round(window[1] / cs.rate_hz, 3)])
     _body_offsets(report["calibration"]["mounts"], cal, template)
