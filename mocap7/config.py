@@ -12,7 +12,7 @@ A flat TOML table; every key is optional:
     format = "bvh"                 # solve: bvh, glb or gltf
     retarget = "pose"              # solve: pose (the actor's joint angles) or reach (the hands'
                                    # contacts kept; docs/characters.md)
-    calibration_pose = "auto"      # solve: the pose held for calibration (auto, T or N;
+    calibration_pose = "auto"      # solve, live, info --setup: the pose held for calibration (auto, T or N;
                                    # docs/calibration.md)
 
 Where it comes from: `mocap7 --config FILE ...`, else `./mocap7.toml` when it

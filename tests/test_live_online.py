@@ -213,4 +213,24 @@ def test_onto_another_character_the_pose_carries_over_and_the_feet_stay_on_the_f
     assert p[60:, feet, 1].min() * m.skeleton.units_m > -0.01     # never through the floor (1 cm)
     e = evaluate_retarget(m, truth)
     off = evaluate_retarget(solve_streams(m7log.read_streams(str(FIXTURES / "walk_normal.m7")), ch).motion, truth)
-    assert e["mpsae_deg"] < off["mpsae_deg"] + 3.0                 # measured 8.0 against 6.7 deg
+    assert e["mpsae_deg"] < off["mpsae_deg"] + 3.0                 # measured 6.4 against 4.3 deg
+
+
+def test_birds_plugged_otherwise_are_said_on_calibration(walk):
+    """The setups' site check in the live solve: a hand bird and a foot bird swapped at the plugs
+    (the hold reads a foot where the log says a hand) is said once calibrated, and in the status;
+    a take plugged right says nothing of it."""
+    from mocap7.truth.simulate import Setup, simulate
+    raw, truth, ch = walk
+    clip = type(truth)(truth.skeleton, truth.rotations[90:], truth.translations[90:], truth.frame_time)
+    plug = ("hip", "chest", "head", "left_foot", "right_hand", "left_hand", "right_foot")
+    sim = simulate(clip, noise="realistic", seed=3, setup=Setup(plug=plug))
+    _, solver = L.replay(sim.data, ch, sim.rate_hz)
+    said = " ".join(solver.take_messages())
+    assert solver.status()["sites"] == "not as the log says"
+    # bird 4 is on the left foot: the hold tells a foot from a hand, not left from right
+    assert "look plugged otherwise than the log says (bird 4 is on the right foot" in said, said
+    assert "left and right the other way round" in said and not solver.status()["calibrated"]
+    _, right = L.replay(raw, ch, 30.0)
+    assert right.status()["sites"] == "as the log says"
+    assert "plugged otherwise" not in " ".join(right.take_messages())

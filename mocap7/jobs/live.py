@@ -158,6 +158,8 @@ class LiveTap:
         out = f"  | live: {head}, behind {s.get('behind', 0)} fr, dropped {dropped}"
         if s.get("gone"):
             out += f", no data: {','.join(s['gone'])}"
+        if s.get("sites") == "not as the log says":
+            out += ", BIRDS NOT AS THE LOG SAYS"
         return out
 
     def messages(self) -> list[str]:
@@ -445,7 +447,7 @@ class SolverLoop:
         behind = self.decoded - self.dropped - self.pushed + st.get("held", 0)
         self.out("status", {"calibrated": bool(st.get("calibrated")), "waiting_for": waiting,
                             "behind": max(behind, 0),
-                            "dropped": self.dropped, "gone": st.get("gone", []),
+                            "dropped": self.dropped, "gone": st.get("gone", []), "sites": st.get("sites", ""),
                             "frame_bytes": self.frame_bytes})
 
     def stats(self) -> dict:
@@ -456,6 +458,7 @@ class SolverLoop:
         return {"rate_hz": self.rate, "frames_decoded": self.decoded, "frames_solved": self.solved,
                 "frames_dropped": self.dropped, "first_solved_frame": self.first_solved,
                 "calibrations": st.get("calibrations", 0), "refinements": st.get("refinements", 0),
+                "sites": st.get("sites", ""),
                 "smoother_lag_frames": st.get("lag_frames"),
                 "latency_ms": {"median": ms(self.lat_e2e, 50), "p99": ms(self.lat_e2e, 99),
                                "max": ms(self.lat_e2e, 100)},

@@ -160,14 +160,18 @@ def format_check(d: dict) -> str:
     if rg.get("max_m") is not None:
         lines.append(f"range        up to {rg['max_m']:.1f} m from the transmitter (95 % of the take within "
                      f"{rg['p95_m']:.1f} m)")
-    lines.append("sensor      bird  strapped at                       offset cm (left up fwd)  valid")
+    rows = []
     for site, v in d["sensors"].items():
         where, off = "-", ""
         if "where" in v:
             where = v["where"] + (f" (on the {v['on']})" if v["on"] in ("forearm", "shank") else "")
             off = " ".join(f"{c:+5.1f}" for c in v["offset_cm"])
         loose = "  LOOSE" if v.get("loose", {}).get("loose") else ""
-        lines.append(f"{_words(site):<12}{v['bird']:>4}  {where:<33} {off:<24} {100 * v['valid_fraction']:5.1f} %{loose}")
+        rows.append((site, v, where, off, loose))
+    w = max([len("strapped at")] + [len(r[2]) for r in rows])     # the column as wide as its longest place
+    lines.append(f"{'sensor':<12}bird  {'strapped at':<{w}} {'offset cm (left up fwd)':<24} valid")
+    for site, v, where, off, loose in rows:
+        lines.append(f"{_words(site):<12}{v['bird']:>4}  {where:<{w}} {off:<24} {100 * v['valid_fraction']:5.1f} %{loose}")
     for n in d["notes"]:
         lines.append(f"note: {n}")
     for p in d["problems"]:

@@ -56,8 +56,9 @@ from .causal import (
     smoothing_lag,
 )
 from .options import REQUIRED_SITES, SolveOptions
-from .pipeline import calibration_window, measured_actor, strap_bones
+from .pipeline import calibration_window, measured_actor, site_map, strap_bones
 from .rig import tpose_m
+from .setup import SiteMap
 from .targets import sensor_bones, sensor_targets
 
 CHECK_S = 0.25           # how often a hold is looked for while waiting
@@ -128,6 +129,11 @@ def calibrate_buffer(streams: SensorStreams, template, opts: SolveOptions, near:
     there is no hold (yet)."""
     if near is not None:
         streams = replace(streams, markers=[(near, "calibration", "")])
+    # the setups' site check on the hold (pipeline.site_map): the live solve keeps the log's order
+    # (the streams go on as they started), and does not calibrate on an order the hold rules out
+    sites = site_map(streams, opts, {})
+    if sites.changed:
+        raise SitesWrong(sites_message(sites.sites, sites.claimed), tuple(sites.sites))
     cs, crep, _ = CL.clean(streams, smooth_hz=opts.smooth_hz, max_fill_s=opts.max_fill_s)
     dead = crep.get("dead_sensors", [])
     for d in dead:
@@ -153,6 +159,21 @@ def calibrate_buffer(streams: SensorStreams, template, opts: SolveOptions, near:
     if chest_ok and (actor is not template or not own_body):
         actor = measured_actor(actor, cal, cs, wpos, wquat)[0]
     return cal, window, cs.frames, chest_ok, actor
+
+
+class SitesWrong(CalibrationError):
+    """The hold reads the birds elsewhere than the log says: (message, the sites found)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+def sites_message(found, claimed) -> str:
+    """The line said when the hold reads the birds elsewhere than the log says."""
+    sm = SiteMap(tuple(found), tuple(claimed), "found")
+    return (f"the birds look plugged otherwise than the log says ({sm.describe_change()}, or the same with left and "
+            "right the other way round): the recording goes on, the live solve waits; re-plug them and press "
+            "Enter in the pose, or record with --map in the order they are plugged (`mocap7 info TAKE --setup`)")
 
 
 class _Now:
@@ -249,6 +270,7 @@ class OnlineSolver:
         self.hold: tuple[int, int] | None = None   # the hold, frame numbers
         self.hold_open = False                # the hold went on to the end of the buffer when found
         self.chest_ok = True
+        self.sites_found: tuple | None = None    # the sites the last hold read, when not the log's
         self.mark_at: int | None = None       # frame number of the last Enter not yet calibrated on
         self.last_check = -(1 << 30)
         self.cal_frames = 0                   # buffer frames at the last calibration
@@ -381,6 +403,12 @@ class OnlineSolver:
         except NoHold:
             self.problem = ""
             return
+        except SitesWrong as e:
+            self.sites_found = e.args[1]
+            if str(e) != self.problem:
+                self.messages.append(str(e))
+            self.problem = str(e)
+            return
         except Mocap7Error as e:
             if str(e) != self.problem:
                 self.messages.append(f"cannot calibrate yet: {e}")
@@ -405,20 +433,21 @@ class OnlineSolver:
             held = {"T": "T-pose", "N": "N-pose"}.get(cal.actor.get("pose"), self.pose)
             self.messages.append(f"calibrated on the {held} held from frame {hold[0]} to {hold[1]} "
                                  f"({(hold[1] - hold[0]) / self.rate:.1f} s; strap sites fit {fit:.1f} sigma)")
+            self.sites_found = None
             if fit > FIT_TRUST_SIGMA:
                 self.messages.append("the pose fits poorly (a loose strap, a swapped bird, a moving or far hold?): "
                                      "the character's own proportions are used; hold still, arms out, within "
                                      "2 m of the transmitter and press Enter to calibrate again")
         else:
             self.refinements += 1
-        self._actor(actor)
+        self._actor(actor, cal)
         if self.cal is None:
             self.cal = cal
             self._first_calibration(cal)
         else:
             self.cal_from, self.cal_to, self.blend_at = self.cal, cal, self.solved
 
-    def _actor(self, actor) -> None:
+    def _actor(self, actor, cal: Calibration) -> None:
         """The actor model a calibration measured (calibrate_buffer), and what the IK reads off it."""
         if actor is not self.template:
             actor = fixed_tpose(actor)
@@ -461,6 +490,7 @@ class OnlineSolver:
                 "frames_in": self.frames, "frames_solved": self.solved, "held": self.frames - self.next_out,
                 "calibrations": self.calibrations, "refinements": self.refinements,
                 "problem": self.problem, "lag_frames": self.lag, "gone": sorted(self.gone),
+                "sites": "not as the log says" if self.sites_found else ("as the log says" if self.cal else ""),
                 "clean": dict(self.clean.counters)}
 
     def take_messages(self) -> list[str]:
