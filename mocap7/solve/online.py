@@ -56,7 +56,7 @@ from .causal import (
     smoothing_lag,
 )
 from .options import REQUIRED_SITES, SolveOptions
-from .pipeline import calibration_window, measured_actor, site_map, strap_bones
+from .pipeline import calibration_window, measured_actor, site_map
 from .rig import tpose_m
 from .setup import SiteMap
 from .targets import sensor_bones, sensor_targets
@@ -149,12 +149,13 @@ def calibrate_buffer(streams: SensorStreams, template, opts: SolveOptions, near:
     if near is not None and not trust_mark and window == (near, min(cs.frames, near + int(round(cs.rate_hz)))):
         # (pipeline.calibration_window's word for "no still hold at the mark")
         raise NoHold("no still hold since the Enter mark yet")
-    cal = calibrate(cs, template, window, chest_ok, pose, own_body=own_body)
-    # then as the batch solve goes on: the straps round a wrist or an ankle, the shoulders
-    # from the take so far (pipeline.strap_bones, measured_actor)
+    # the straps riding on the forearm or the shank (pipeline.strap_bones) only when given
+    # (SolveOptions.lower_bones): read off the take so far they flip as the buffer grows (the
+    # realistic bench's live jitter 1.488 -> 1.501 times the truth's, MPJPE 1.579 -> 1.584 cm)
+    cal = calibrate(cs, template, window, chest_ok, pose, lower=opts.lower_bones, own_body=own_body)
     wpos, wquat = cal.to_world(cs.pos, cs.quat)
-    cal, wpos, wquat, _ = strap_bones(cs, template, cal, wpos, wquat, chest_ok, pose, own_body, opts.lower_bones)
     cal.actor["pose"] = pose
+    # then as the batch solve goes on: the shoulders from the take so far (pipeline.measured_actor)
     actor = RT.actor_model(template, cal.ratios)
     if chest_ok and (actor is not template or not own_body):
         actor = measured_actor(actor, cal, cs, wpos, wquat)[0]
