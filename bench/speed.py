@@ -74,7 +74,7 @@ def run_stages(take: str, out: str) -> dict:
     from mocap7.solve.body_ik import solve_ik
     from mocap7.solve.calibrate import calibrate
     from mocap7.solve.options import SolveOptions
-    from mocap7.solve.pipeline import calibration_window as _calibration_window
+    from mocap7.solve import pipeline as PL
     from mocap7.take import m7log
 
     t = {}
@@ -83,19 +83,23 @@ def run_stages(take: str, out: str) -> dict:
     t["read_decode"] = time.perf_counter() - t0
     opts = SolveOptions()
     t0 = time.perf_counter()
+    PL.site_map(s, opts, {})                       # which bird is where (the log's order here)
+    t["sites"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     cs, rep, _ = CL.clean(s, smooth_hz=opts.smooth_hz)
     t["clean"] = time.perf_counter() - t0
     ch = default_character()
     t0 = time.perf_counter()
-    w, _ = _calibration_window(cs, opts)
+    w, _, pose = PL.calibration_window(cs, opts)
     template = RT.actor_template(ch)
-    cal = calibrate(cs, template, w, own_body=template is ch)
-    actor = RT.actor_model(template, cal.ratios)
+    own = template is ch
+    cal = calibrate(cs, template, w, pose=pose, own_body=own)
     wpos, wquat = cal.to_world(cs.pos, cs.quat)
+    cal, wpos, wquat, _ = PL.strap_bones(cs, template, cal, wpos, wquat, True, pose, own)
+    actor = RT.actor_model(template, cal.ratios)
     t["calibrate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    import numpy as np
-    actor, _ = RT.measure_shoulders(actor, cal, wpos, wquat, cs.rate_hz, np.median(cs.pos[w[0]:w[1]], axis=0))
+    actor, _ = PL.measured_actor(actor, cal, cs, wpos, wquat)
     t["measure"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     contacts: dict = {}
@@ -177,7 +181,8 @@ def faults_runs(take: str, work: str, repeat: int) -> dict:
             raise SystemExit(f"bench: mocap7 solve {take} failed (status {status})")
         with open(rep) as f:
             report = json.load(f)
-        runs.append({"wall_s": round(wall, 3), "peak_rss_mb": round(ru.ru_maxrss / 1024.0), "bvh_mb":
+        runs.append({"wall_s": round(wall, 3), "user_s": round(ru.ru_utime, 2), "sys_s": round(ru.ru_stime, 2),
+                     "peak_rss_mb": round(ru.ru_maxrss / 1024.0), "bvh_mb":
                      round(os.path.getsize(out) / 1e6), "timings_s": report["timings_s"],
                      "frames": report["frames_take"], "rate_hz": report["rate_hz"],
                      "clean": {k: report["clean"][k] for k in ("hemisphere_flips", "missing_records", "spikes",
@@ -208,15 +213,17 @@ def _faults_md(fr: dict) -> list:
              f"{c['spikes']:,} spikes. `mocap7 solve TAKE -o out.bvh --calibration {FAULTS_CALIBRATION}` "
              f"({fr['bvh_mb']} MB of BVH), from process start to the file closed:\n",
              "| stage | seconds | frames/s |", "|---|---|---|"]
-    for k in ("read_decode", "clean", "calibrate", "targets", "ik", "write"):
-        if k in t:
-            lines.append(f"| {k.replace('_', ' ')} | {t[k]:.2f} | {F / max(t[k], 1e-9):,.0f} |")
+    for k, v in t.items():
+        if k != "total":
+            lines.append(f"| {k.replace('_', ' ')} | {v:.2f} | {F / max(v, 1e-9):,.0f} |")
     lines.append(f"| **process, end to end** | **{fr['wall_s']:.2f}** | **{F / fr['wall_s']:,.0f}** |")
     lines.append(f"\nBest of {len(fr['walls_of_runs_s'])} runs (walls "
                  f"{', '.join(f'{w:.2f}' for w in fr['walls_of_runs_s'])} s; targets 10 s and 2 GB); "
                  f"peak memory {fr['peak_rss_mb']:,} MB (the largest process of the solve's tree, "
                  f"wait4's ru_maxrss; runs {', '.join(str(m) for m in fr['peak_rss_of_runs_mb'])} MB); "
-                 f"load average {fr['load_average_before']:.2f} before.\n")
+                 f"load average {fr['load_average_before']:.2f} before. The best run's CPU: "
+                 f"{fr['user_s']:.2f} s user, {fr['sys_s']:.2f} s system (the process tree; on this VM the "
+                 "system time is mostly the host backing fresh memory pages).\n")
     return lines
 
 

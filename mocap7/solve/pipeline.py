@@ -134,14 +134,14 @@ def site_map(streams: SensorStreams, opts: SolveOptions, report: dict) -> SU.Sit
 
 
 def _facing_of(cs, character, window, chest_ok, pose, rate_hz, own_body=True):
-    """Calibration, world streams and facing evidence of cleaned streams labeled one way."""
+    """Calibration and facing evidence of cleaned streams labeled one way (the evidence on at
+    most 20,000 frames evenly spread: to_world is per frame, so of those frames alone)."""
     cal = calibrate(cs, character, window, chest_ok, pose, own_body=own_body)
-    wpos, wquat = cal.to_world(cs.pos, cs.quat)
-    F = wpos.shape[0]
-    step = max(1, F // 20000)
-    joints, D_hips = SU.facing_joints(cal, wpos[::step], wquat[::step], character)
+    step = max(1, cs.frames // 20000)
+    wpos, wquat = cal.to_world(cs.pos[::step], cs.quat[::step])
+    joints, D_hips = SU.facing_joints(cal, wpos, wquat, character)
     start = min(max(0, (window[1] + int(round(0.5 * rate_hz))) // step), max(0, joints["hips"].shape[0] - 2))
-    return cal, wpos, wquat, SU.facing_evidence(joints, D_hips, rate_hz / step, start=start)
+    return cal, SU.facing_evidence(joints, D_hips, rate_hz / step, start=start)
 
 
 def _settle_facing(sm: SU.SiteMap, cs, character, window, chest_ok, pose, own_body=True):
@@ -151,14 +151,14 @@ def _settle_facing(sm: SU.SiteMap, cs, character, window, chest_ok, pose, own_bo
     clear contrast, else a CalibrationError names both orders. Returns (site map, cleaned
     streams, calibration, world pos, world quat) of the labeling chosen."""
     r = cs.rate_hz
-    cal_a, wpos_a, wquat_a, ev_a = _facing_of(cs, character, window, chest_ok, pose, r, own_body)
+    cal_a, ev_a = _facing_of(cs, character, window, chest_ok, pose, r, own_body)
     cs_b = SU.relabel(cs, sm.mirror)
-    cal_b, wpos_b, wquat_b, ev_b = _facing_of(cs_b, character, window, chest_ok, pose, r, own_body)
+    cal_b, ev_b = _facing_of(cs_b, character, window, chest_ok, pose, r, own_body)
     D = SU.facing_contrast(ev_a, ev_b)
     facing = {"contrast": round(D, 3), **{k: round(v, 3) for k, v in ev_a.items()}}
     if sm.how == "log" and D > -SU.FACING_DECISIVE:
         sm.facing = facing
-        return sm, cs, cal_a, wpos_a, wquat_a
+        return (sm, cs, cal_a, *cal_a.to_world(cs.pos, cs.quat))
     if sm.how != "log" and abs(D) < SU.FACING_WEAK:
         E = float(ev_a["evidence"] - ev_b["evidence"])
         why = ("its steps and bends say one way, how its arms are held the other" if E * (D - E) < 0
@@ -168,12 +168,12 @@ def _settle_facing(sm: SU.SiteMap, cs, character, window, chest_ok, pose, own_bo
                                f"{','.join(sm.sites)} or --sites {','.join(sm.mirror)}")
     if D >= 0:
         sm.facing = facing
-        return sm, cs, cal_a, wpos_a, wquat_a
+        return (sm, cs, cal_a, *cal_a.to_world(cs.pos, cs.quat))
     # the actor faced the other way: left and right are the other way round
     facing["contrast"] = round(-D, 3)
     sm = SU.SiteMap(sm.mirror, sm.claimed, "found", sm.hold, None, facing,
                     sm.notes + ["left and right from the way the actor faced"])
-    return sm, cs_b, cal_b, wpos_b, wquat_b
+    return (sm, cs_b, cal_b, *cal_b.to_world(cs_b.pos, cs_b.quat))
 
 
 def _body_offsets(mounts: dict, cal, template) -> None:

@@ -393,6 +393,14 @@ def _fk_joints(sk, rot, trans, joints, units_m, G: dict | None = None):
     need = sorted({a for j in joints for a in sk.chain(j)})
     G = {} if G is None else G
     out: dict = {}
+
+    def local(j):
+        # a joint's local rotations as a component-major copy: rot[:, j] strides by the whole
+        # frame (J x 4 numbers), and every later product reads it a component at a time
+        r = Q.empty(rot[:, j].shape)
+        r[...] = rot[:, j]
+        return r
+
     for j in need:
         p = sk.parents[j]
         t = trans[:, j]
@@ -403,13 +411,13 @@ def _fk_joints(sk, rot, trans, joints, units_m, G: dict | None = None):
         if p < 0:
             g = G.get(j)
             if g is None:
-                g = G[j] = rot[:, j]
+                g = G[j] = local(j)
             out[j] = (g, np.broadcast_to(t, (rot.shape[0], 3)) if t.ndim == 1 else t)
         else:
             gp, xp = out[p]
             g = G.get(j)
             if g is None:
-                g = G[j] = Q.mul(gp, rot[:, j])
+                g = G[j] = Q.mul(gp, local(j))
             out[j] = (g, xp + Q.rotate(gp, t))
     return out
 

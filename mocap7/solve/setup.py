@@ -151,16 +151,28 @@ def check_labeling(sites, where: str = "the log") -> None:
 
 # ------------------------------------------------------------------ stillness
 
+def _rows(pos: np.ndarray, k: int) -> np.ndarray:
+    """Sensor k's positions of pos (F, S, 3) as a C-ordered (3, F) copy: each coordinate's
+    samples contiguous for the moving means along time, one sensor at a time (a 1-hour take at
+    100 Hz: 9 MB, under glibc's mmap threshold, where the whole (F, S, 3) strided took 3.6 s)."""
+    return np.ascontiguousarray(np.asarray(pos[:, k, :], dtype=float).T)
+
+
 def noise_level(pos: np.ndarray, rate_hz: float) -> np.ndarray:
     """Each sensor's noise (metres, standard deviation per axis) in positions pos (F, S, 3):
     the median over the take of the scatter about a 0.2 s moving mean (a robust floor: motion
     only adds to it)."""
-    F = pos.shape[0]
+    return np.array([_noise_level(_rows(pos, k), rate_hz) for k in range(pos.shape[1])])
+
+
+def _noise_level(X: np.ndarray, rate_hz: float) -> float:
+    """noise_level of one sensor's (3, F) rows."""
+    F = X.shape[-1]
     n = max(3, int(round(0.2 * rate_hz)) | 1)
     if F < 2 * n:
-        return np.zeros(pos.shape[1])
-    r = pos - moving_mean(pos, n, axis=0)
-    return np.median(np.sqrt(np.mean(r * r, axis=-1)), axis=0) * np.sqrt(n / max(n - 1, 1))
+        return 0.0
+    r = X - moving_mean(X, n, axis=-1)
+    return float(np.median(np.sqrt(np.mean(r * r, axis=0)))) * np.sqrt(n / max(n - 1, 1))
 
 
 def still_mask(pos: np.ndarray, rate_hz: float, noise: np.ndarray | None = None) -> np.ndarray:
@@ -171,12 +183,15 @@ def still_mask(pos: np.ndarray, rate_hz: float, noise: np.ndarray | None = None)
     n = max(3, int(round(STILL_WINDOW_S * rate_hz)))
     if F < n:
         return np.zeros(F, dtype=bool)
-    noise = noise_level(pos, rate_hz) if noise is None else noise
-    m1 = moving_mean(pos, n, axis=0)
-    m2 = moving_mean(pos * pos, n, axis=0)
-    sd = np.sqrt(np.maximum(np.sum(m2 - m1 * m1, axis=-1), 0.0))           # (F, S), 3-D scatter
-    bar = STILL_M + NOISE_K * np.sqrt(3.0) * noise                           # per sensor
-    return np.all(sd < bar[None, :], axis=1)
+    still = np.ones(F, dtype=bool)
+    for k in range(S):                                                    # a sensor at a time (see _rows)
+        X = _rows(pos, k)
+        nz = _noise_level(X, rate_hz) if noise is None else noise[k]
+        m1 = moving_mean(X, n, axis=-1)
+        m2 = moving_mean(X * X, n, axis=-1)
+        sd = np.sqrt(np.maximum(np.sum(m2 - m1 * m1, axis=0), 0.0))      # (F,), 3-D scatter
+        still &= sd < STILL_M + NOISE_K * np.sqrt(3.0) * nz
+    return still
 
 
 def runs(mask: np.ndarray, min_len: float) -> list:
