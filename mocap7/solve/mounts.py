@@ -119,8 +119,10 @@ def which_bones(cal, wpos: np.ndarray, wquat: np.ndarray, character, actor_T: np
         return out
     R = Q.to_matrix(wquat[idx])                                  # (n, S, 3, 3)
     P = wpos[idx]
-    Rh = Q.to_matrix(np.mean(wquat[a:b], axis=0) / np.linalg.norm(np.mean(wquat[a:b], axis=0), axis=-1,
-                                                                     keepdims=True))
+    qh = np.mean(wquat[a:b], axis=0)
+    n_h = np.linalg.norm(qh, axis=-1, keepdims=True)
+    usable = np.all(np.isfinite(qh), axis=-1) & (n_h[:, 0] > 1e-9)    # a dead sensor (the chest) has no hold
+    Rh = Q.to_matrix(np.where(usable[:, None], qh / np.where(n_h > 1e-9, n_h, 1.0), Q.IDENTITY))
     Ph = np.median(wpos[a:b], axis=0)
     for side in ("left", "right"):
         for limb, site, body, top, mid, end in (("leg", f"{side}_foot", "hip", "upper_leg", "lower_leg", "foot"),
@@ -128,6 +130,8 @@ def which_bones(cal, wpos: np.ndarray, wquat: np.ndarray, character, actor_T: np
             if site not in sites or body not in sites:
                 continue
             k, kb = sites.index(site), sites.index(body)
+            if not (usable[k] and usable[kb]):
+                continue
             j_top, j_mid, j_end = r[f"{side}_{top}"], r[f"{side}_{mid}"], r[f"{side}_{end}"]
             # first guesses from the hold: each point where the actor model puts it, in its sensor's frame
             m0 = Rh[k].T @ (actor_T[j_mid] - Ph[k])
