@@ -79,7 +79,7 @@ def _stage_bar():
 @click.option("--map", "maps", multiple=True, metavar="ROLE=JOINT", help="Map a role to a joint name (repeatable).")
 @click.option("--map-file", type=click.Path(dir_okay=False), default=None, help="JSON file of role -> joint name.")
 @click.option("--calibration", default="auto", show_default=True, metavar="auto|marker|START-END",
-              help="The T-pose hold: auto-detected, the record marker, or seconds (e.g. 0-2).")
+              help="The calibration hold: auto-detected (a T-pose or an N-pose), the record marker, or seconds (e.g. 0-2).")
 @click.option("--calibration-pose", "calibration_pose", type=click.Choice(["auto", "T", "N"], case_sensitive=False),
               default=None, help="The pose held for calibration: T (arms out), N (arms down) [default: auto, read off the hold].")
 @click.option("--sites", "sites", default=None, metavar="SITE,SITE,...",

@@ -94,11 +94,12 @@ def validate(raw: dict, path: str = FILENAME) -> dict:
         if isinstance(v, bool) or not isinstance(v, int) or v not in FULL_SCALES:
             raise _bad(path, "full_scale", "36, 72 or 144 (inches)", raw["full_scale"])
         out["full_scale"] = v
-    if "hemisphere" in raw:
-        v = raw["hemisphere"]
-        if not isinstance(v, str) or v.lower() not in HEMISPHERES:
-            raise _bad(path, "hemisphere", "one of " + ", ".join(HEMISPHERES), v)
-        out["hemisphere"] = v.lower()
+    for key, choices in (("hemisphere", HEMISPHERES), ("format", FORMATS), ("retarget", RETARGETS)):
+        if key in raw:
+            v = raw[key]
+            if not isinstance(v, str) or v.lower() not in choices:
+                raise _bad(path, key, "one of " + ", ".join(choices), v)
+            out[key] = v.lower()
     if "character" in raw:
         v = raw["character"]
         if not isinstance(v, str) or not v.strip():
@@ -106,16 +107,6 @@ def validate(raw: dict, path: str = FILENAME) -> dict:
         if v != "default" and not os.path.isabs(v):
             v = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(path)), v))
         out["character"] = v
-    if "format" in raw:
-        v = raw["format"]
-        if not isinstance(v, str) or v.lower() not in FORMATS:
-            raise _bad(path, "format", "one of " + ", ".join(FORMATS), v)
-        out["format"] = v.lower()
-    if "retarget" in raw:
-        v = raw["retarget"]
-        if not isinstance(v, str) or v.lower() not in RETARGETS:
-            raise _bad(path, "retarget", "one of " + ", ".join(RETARGETS), v)
-        out["retarget"] = v.lower()
     if "calibration_pose" in raw:
         v = raw["calibration_pose"]
         got = {p.lower(): p for p in POSES}.get(v.lower()) if isinstance(v, str) else None
