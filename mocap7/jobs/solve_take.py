@@ -37,10 +37,11 @@ def solve_take(take: str, out: str, character=None, opts: SolveOptions | None = 
     tick = progress or (lambda stage, f: None)
     t0 = time.perf_counter()
     tick("read", 0.0)
-    streams = read_take(take, raw_rate_hz)
+    take_streams = [read_take(take, raw_rate_hz)]
     t_read = time.perf_counter() - t0
     ch = character if character is not None else default_character()
-    res = solve_streams(streams, ch, opts, progress=tick)
+    # the streams handed over (the solve's the only reference): freed once cleaned
+    res = solve_streams(take_streams.pop(), ch, opts, progress=tick, keep_world=False)
     tick("write", 0.0)
     res.report.setdefault("timings_s", {})["read_decode"] = round(t_read, 4)
     t1 = time.perf_counter()

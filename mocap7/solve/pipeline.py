@@ -212,7 +212,7 @@ def gap_warnings(crep: dict, sites: list, rate_hz: float) -> list:
     return out
 
 
-def _loose(cal, character, wpos, wquat, contacts: dict, cs, window) -> dict:
+def _loose(cal, character, wpos, wquat, contacts: dict, rate_hz: float, window) -> dict:
     """mounts.loose_straps of a solved take: the feet's bones from their mounts, their planted
     frames."""
     from .rig import tpose_m
@@ -228,7 +228,7 @@ def _loose(cal, character, wpos, wquat, contacts: dict, cs, window) -> dict:
         D[x] = Q.mul(bones[x][0], Q.conj(grot_T[j]))
     stance = {f"{side}_foot": np.asarray(contacts[side])[::step] for side in ("left", "right")
               if side in contacts and f"{side}_foot" not in cal.lower}
-    return MT.loose_straps(D, stance, (window[1] + int(round(cs.rate_hz))) // step, cs.rate_hz / step)
+    return MT.loose_straps(D, stance, (window[1] + int(round(rate_hz))) // step, rate_hz / step)
 
 
 def strap_bones(cs: SensorStreams, template, cal, wpos, wquat, chest_ok: bool, pose: str, own: bool,
@@ -255,9 +255,14 @@ def measured_actor(actor, cal, cs: SensorStreams, wpos, wquat):
     return RT.measure_shoulders(actor, cal, wpos, wquat, cs.rate_hz, hold)
 
 
-def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None = None, progress=None) -> SolveResult:
+def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None = None, progress=None,
+                  keep_world: bool = True) -> SolveResult:
     """Solve cleaned-or-raw streams on a character. progress: optional
-    callable(stage, fraction 0..1) for a progress display."""
+    callable(stage, fraction 0..1) for a progress display. keep_world=False: the result holds no
+    world sensor streams, and the take's arrays are let go of as soon as each stage is done with
+    them (a caller that passes the only reference to `streams` frees them after the clean: the
+    retarget's arrays then take the memory the take's had -- an hour at 100 Hz: 0.4 GB less at the
+    peak, and on a VM whose fresh memory pages cost the host tens of microseconds each, seconds)."""
     opts = opts or SolveOptions()
     tick = progress or (lambda stage, f: None)
     report: dict = {"frames_take": streams.frames, "rate_hz": streams.rate_hz}
@@ -279,6 +284,8 @@ def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None =
     tick("clean", 0.0)
     with _timed(report, "clean"):
         cs, crep, long_gap = CL.clean(streams, smooth_hz=opts.smooth_hz, max_fill_s=opts.max_fill_s)
+    if not keep_world:
+        streams = long_gap = None                          # (the raw take: not read again)
     report["clean"] = crep
     warnings = report.setdefault("warnings", [])
     for d in crep.get("dead_sensors", []):
@@ -325,29 +332,34 @@ def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None =
                         "sigma): the actor's proportions were not measured; hold the T-pose still, arms out, "
                         "within 2 m of the transmitter")
     # ---------------------------------------------------------------- IK
+    rate = cs.rate_hz
+    if not keep_world:
+        cs = None                                          # the cleaned streams: the world's are what is left
     contacts: dict = {}
     with _timed(report, "ik"):
-        rot, trans, irep = solve_ik(actor, cal, wpos, wquat, cs.rate_hz, opts, chest_ok,
+        rot, trans, irep = solve_ik(actor, cal, wpos, wquat, rate, opts, chest_ok,
                                     progress=lambda f: tick("ik", f), contacts_out=contacts)
     report["ik"] = irep
-    report["loose"] = _loose(cal, template, wpos, wquat, contacts, cs, window)
+    report["loose"] = _loose(cal, template, wpos, wquat, contacts, rate, window)
+    if not keep_world:
+        wpos = wquat = None                                # the retarget needs none of them
     for site, v in report["loose"].items():
         if v["loose"]:
             warnings.append(f"the {site.replace('_', ' ')} sensor looks loose: the foot, standing flat, tilted "
                             f"{v['drift_deg']:.0f} deg away from flat over the take (tighten its strap)")
     # ---------------------------------------------------------------- retarget
     with _timed(report, "retarget"):
-        rot, trans, report["retarget"] = RT.retarget(actor, character, rot, trans, contacts, cs.rate_hz, opts)
+        rot, trans, report["retarget"] = RT.retarget(actor, character, rot, trans, contacts, rate, opts)
     F = rot.shape[0]
-    motion = Motion(character.skeleton, rot, trans, 1.0 / cs.rate_hz)
+    motion = Motion(character.skeleton, rot, trans, 1.0 / rate)
     # ---------------------------------------------------------------- cut / resample
     a, b = 0, F
     if opts.from_s is not None:
-        a = int(round(opts.from_s * cs.rate_hz))
+        a = int(round(opts.from_s * rate))
     if opts.to_s is not None:
-        b = int(round(opts.to_s * cs.rate_hz)) + 1      # --to is inclusive
+        b = int(round(opts.to_s * rate)) + 1      # --to is inclusive
     if a >= F:
-        raise UsageError(f"--from {opts.from_s} is past the end of the take ({F / cs.rate_hz:.2f} s)")
+        raise UsageError(f"--from {opts.from_s} is past the end of the take ({F / rate:.2f} s)")
     if b <= a:
         raise UsageError("--to must be after --from")
     b = min(b, F)
@@ -357,7 +369,7 @@ def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None =
         motion = resample(motion, opts.fps)
     report["frames_out"] = motion.frames
     report["fps_out"] = round(motion.fps, 6)
-    return SolveResult(motion, report, cal, (wpos, wquat))
+    return SolveResult(motion, report, cal, (wpos, wquat) if keep_world else None)
 
 
 def resample(m: Motion, fps: float) -> Motion:

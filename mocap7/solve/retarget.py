@@ -684,26 +684,38 @@ def _legs_to(character, rot, G, P, pins: dict, ws: dict, opts, rep: dict) -> Non
         p0, w = P[c], ws[s]
         target = pins[s]
         target[:, [0, 2]] = p0[:, [0, 2]] + w[:, None] * (target[:, [0, 2]] - p0[:, [0, 2]])
-        g_foot = G[c]
         lifted = np.zeros(F, dtype=bool)
-        if opts.floor:
-            g_foot, y = _foot_to_floor(character, s, G[c], target, np.radians(FOOT_PITCH_MAX_DEG))
-            lifted = y > target[:, 1] + 1e-6
-            target[:, 1] = y
-        move = Q.norm(target - p0) + Q.angle(Q.inv_mul(G[c], g_foot))
-        todo = np.flatnonzero(move > 1e-6)
+        need = sorted(set(sk.chain(c)))
+        short, moved = 0.0, False
+        # a block of frames at a time (each frame's own arithmetic): the temporaries of a block, not
+        # of the take (an hour at 100 Hz: 0.2 GB less at the solve's peak)
+        for f0 in range(0, F, LEG_BLOCK):
+            blk = slice(f0, min(F, f0 + LEG_BLOCK))
+            g_foot = G[c][blk]
+            if opts.floor:
+                g_foot, y = _foot_to_floor(character, s, g_foot, target[blk], np.radians(FOOT_PITCH_MAX_DEG))
+                lifted[blk] = y > target[blk, 1] + 1e-6
+                target[blk, 1] = y
+            move = Q.norm(target[blk] - p0[blk]) + Q.angle(Q.inv_mul(G[c][blk], g_foot))
+            todo = np.flatnonzero(move > 1e-6)
+            if len(todo) == 0:
+                continue
+            frames = f0 + todo
+            moved = True
+            Gs = {j: G[j][frames] for j in need}
+            Ps = {j: P[j][frames] for j in need}
+            Gs[c] = g_foot[todo]
+            new, sh = _limb_to(character, s, "leg", Gs, Ps, target[frames], opts.leg_soft_reach_m)
+            short += sh * len(todo)
+            _set_globals(sk, rot, Gs, new, keep=[c], frames=frames)
         rep[f"{s}_foot_pinned_fraction"] = round(float(np.mean(w > 0.5)), 4)
         rep[f"{s}_foot_floor_lift_fraction"] = round(float(np.mean(lifted)), 4)
         rep[f"{s}_foot_correction_cm_mean"] = round(float(np.mean(Q.norm(target - p0))) * 100, 3)
-        if len(todo) == 0:
-            continue
-        need = sorted(set(sk.chain(c)))
-        Gs = {j: G[j][todo] for j in need}
-        Ps = {j: P[j][todo] for j in need}
-        Gs[c] = g_foot[todo]
-        new, short = _limb_to(character, s, "leg", Gs, Ps, target[todo], opts.leg_soft_reach_m)
-        rep[f"{s}_leg_short_fraction"] = round(short * len(todo) / F, 4)
-        _set_globals(sk, rot, Gs, new, keep=[c], frames=todo)
+        if moved:
+            rep[f"{s}_leg_short_fraction"] = round(short / F, 4)
+
+
+LEG_BLOCK = 65536          # frames the legs' solve takes at a time
 
 
 def retarget(actor, character, rot, trans, planted: dict, rate_hz: float, opts):
