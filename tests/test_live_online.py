@@ -234,3 +234,31 @@ def test_birds_plugged_otherwise_are_said_on_calibration(walk):
     _, right = L.replay(raw, ch, 30.0)
     assert right.status()["sites"] == "as the log says"
     assert "plugged otherwise" not in " ".join(right.take_messages())
+
+
+def test_the_live_solve_and_its_calibration_worker_need_no_scipy():
+    """scipy is a test-only dependency: with it missing (an import of it fails), the calibration
+    worker still starts (else the calibrations would run in the solver's own process, holding the
+    frames up) and the live solve of a fixture calibrates and solves."""
+    import subprocess
+    import sys
+    code = ("import sys\n"
+            "class NoScipy:\n"
+            "    def find_spec(self, name, path=None, target=None):\n"
+            "        if name.split('.')[0] == 'scipy':\n"
+            "            raise ImportError('no scipy here')\n"
+            "sys.meta_path.insert(0, NoScipy())\n"
+            "from mocap7.jobs import live as L\n"
+            "from mocap7.take import m7log\n"
+            "from mocap7.formats import bvh\n"
+            "from mocap7.character.model import character_from_skeleton\n"
+            "pool = L._calibration_pool()\n"
+            "assert pool is not None, 'no calibration worker'\n"
+            "pool.shutdown()\n"
+            "h, raw = m7log.read_raw(sys.argv[1])\n"
+            "t = bvh.load(sys.argv[2])\n"
+            "m, solver = L.replay(raw, character_from_skeleton(t.skeleton, motion=t), 30.0)\n"
+            "print('calibrated' if m is not None and solver.status()['calibrated'] else 'not calibrated')\n")
+    out = subprocess.run([sys.executable, "-c", code, str(FIXTURES / "walk_normal.m7"),
+                          str(FIXTURES / "walk_normal.truth.bvh")], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.strip() == "calibrated", out.stderr[-800:]

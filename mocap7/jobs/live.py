@@ -495,10 +495,9 @@ def _orphan_guard(parent: int) -> None:
 
 
 def _warm() -> None:
-    """What a calibration imports on its first call, imported before it is needed."""
-    import scipy.interpolate  # noqa: F401
-    import scipy.ndimage  # noqa: F401
-    import scipy.signal  # noqa: F401
+    """What a calibration imports on its first call, imported before it is needed (numpy only:
+    the solve imports no scipy, a test-only dependency)."""
+    from ..solve import online, pipeline, setup  # noqa: F401
 
 
 def solver_main(data_conn, status_conn, loop: SolverLoop, parent: int) -> None:
