@@ -503,8 +503,11 @@ def _warm() -> None:
 def solver_main(data_conn, status_conn, loop: SolverLoop, parent: int) -> None:
     """The solver process: read the tap's messages until the end (or the
     recorder's process is gone), then finish the streams."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)         # Ctrl-C is the recorder's to handle
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    # Ctrl-C and SIGTERM (`timeout`, `kill -- -PGID`: the whole group) are the recorder's to handle: it
+    # stops the take and tells this process to finish its streams and report (its pipe closing ends it
+    # if the recorder is gone)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
         while not loop.ended:
             if data_conn.poll(0.05):
