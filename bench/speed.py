@@ -83,7 +83,7 @@ def run_stages(take: str, out: str) -> dict:
     t["read_decode"] = time.perf_counter() - t0
     opts = SolveOptions()
     t0 = time.perf_counter()
-    PL.site_map(s, opts, {})                       # which bird is where (the log's order here)
+    PL.site_map(s, opts)                       # which bird is where (the log's order here)
     t["sites"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     cs, rep, _ = CL.clean(s, smooth_hz=opts.smooth_hz)

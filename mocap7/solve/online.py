@@ -116,24 +116,28 @@ class NoHold(CalibrationError):
 
 
 def calibrate_buffer(streams: SensorStreams, template, opts: SolveOptions, near: int | None = None,
-                     trust_mark: bool = True, own_body: bool = True):
+                     trust_mark: bool = True, own_body: bool = True, site_check: bool = True):
     """The batch calibration of buffered raw frames: clean, the hold (the one
     at or just after frame `near` of the buffer if given, else the longest),
     calibrate the actor as the batch solve does (template:
     retarget.actor_template of the character; own_body: it is the character
     itself). Without a still hold at the mark the batch takes the second
-    after it (the operator's word): only with trust_mark. Returns
+    after it (the operator's word): only with trust_mark. site_check: read
+    the birds' sites off the hold first (SitesWrong when it rules the log's
+    order out; a refinement of the same hold skips it). Returns
     (Calibration (the pose held, "T" or "N", in its actor["pose"]), (a, b) the hold in buffer
     frames, the cleaned streams' frame count, chest_ok, the actor model: the template with
     the calibration's ratios and the shoulders measured on the buffer); CalibrationError when
     there is no hold (yet)."""
     if near is not None:
         streams = replace(streams, markers=[(near, "calibration", "")])
-    # the setups' site check on the hold (pipeline.site_map): the live solve keeps the log's order
-    # (the streams go on as they started), and does not calibrate on an order the hold rules out
-    sites = site_map(streams, opts, {})
-    if sites.changed:
-        raise SitesWrong(sites_message(sites.sites, sites.claimed), tuple(sites.sites))
+    # the setups' site check on a new hold (pipeline.site_map; a refinement is the same hold): the
+    # live solve keeps the log's order (the streams go on as they started), and does not calibrate
+    # on an order the hold rules out
+    if site_check:
+        sites = site_map(streams, opts)
+        if sites.changed:
+            raise SitesWrong(sites_message(sites.sites, sites.claimed), tuple(sites.sites))
     cs, crep, _ = CL.clean(streams, smooth_hz=opts.smooth_hz, max_fill_s=opts.max_fill_s)
     dead = crep.get("dead_sensors", [])
     for d in dead:
@@ -396,7 +400,7 @@ class OnlineSolver:
     def _start(self, near, kind) -> None:
         trust = near is not None and kind == "hold" and self.frames - self.mark_at > MARK_WAIT_S * self.rate
         self.job = (self.run_async(calibrate_buffer, self._streams(), self.template, self.opts, near, trust,
-                                   self.template is self.character), kind, self.buf.first)
+                                   self.template is self.character, kind == "hold"), kind, self.buf.first)
 
     def _finished(self, fut, kind, first) -> None:
         try:

@@ -110,7 +110,7 @@ def _pose_of(s: SensorStreams, window, want: str) -> str:
     return "T" if hd is None else hd.pose
 
 
-def site_map(streams: SensorStreams, opts: SolveOptions, report: dict) -> SU.SiteMap:
+def site_map(streams: SensorStreams, opts: SolveOptions) -> SU.SiteMap:
     """Which bird is on which site: given (opts.sites), or read off the take's hold (the log's
     sites kept where the data agree with them); see setup.py."""
     claimed = tuple(streams.sites)
@@ -270,7 +270,7 @@ def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None =
         raise DataError("the take is empty (fewer than 2 frames)")
     # ---------------------------------------------------------------- which bird is where
     with _timed(report, "sites"):
-        sm = site_map(streams, opts, report)
+        sm = site_map(streams, opts)
     if sm.changed:
         streams = SU.relabel(streams, sm.sites)
     sites = list(streams.sites)
@@ -283,9 +283,9 @@ def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None =
     # ---------------------------------------------------------------- clean
     tick("clean", 0.0)
     with _timed(report, "clean"):
-        cs, crep, long_gap = CL.clean(streams, smooth_hz=opts.smooth_hz, max_fill_s=opts.max_fill_s)
+        cs, crep, _ = CL.clean(streams, smooth_hz=opts.smooth_hz, max_fill_s=opts.max_fill_s)
     if not keep_world:
-        streams = long_gap = None                          # (the raw take: not read again)
+        streams = None                                     # (the raw take: not read again)
     report["clean"] = crep
     warnings = report.setdefault("warnings", [])
     for d in crep.get("dead_sensors", []):

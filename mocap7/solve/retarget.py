@@ -886,7 +886,7 @@ def _reach(actor, character, rot, trans, fa, opts, rep):
     """`reach`: the character's arms solved to reach_targets (in the plane
     the pose bends each elbow in, the forearm's twist and the hand's turn
     kept)."""
-    sk, ska = character.skeleton, actor.skeleton
+    sk = character.skeleton
     r, ra = character.roles, actor.roles
     parts = ("left_hand", "right_hand", "head", "chest", "hips")
     fc = _fk_joints(sk, rot, trans, [r[x] for x in parts], sk.units_m)
