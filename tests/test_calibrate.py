@@ -167,6 +167,54 @@ def test_place_actor_recovers_a_smaller_actor():
     assert np.linalg.norm(c - c_true) < 0.02
 
 
+def test_place_actor_measures_the_shoulders_height_from_the_hands():
+    """An actor whose shoulders sit 2.5 cm higher on the trunk than the
+    character's, arms held out level with the hand sensors on the backs of
+    the hands (palms down): fitted with the lift free, the hands' distances
+    off the arms' line say it (pulled a little towards the character's by
+    SHOULDER_LIFT_SIGMA); the placement and the ratios stay."""
+    ch = default_character()
+    roles = ch.roles
+    _, p = ch.tpose_fk()
+    p = p * ch.skeleton.units_m
+    chain = C.chain_of_joints(ch.skeleton, roles)
+    A = C.chain_matrix(p, ch.skeleton.parents, chain)
+    lift = C.arm_lift_joints(ch.skeleton, roles)
+    assert lift[roles["left_hand"]] and lift[roles["right_upper_arm"]]
+    assert not lift[roles["chest"]] and not lift[roles["left_shoulder"]] and not lift[roles["head"]]
+    P = np.einsum("k,kjd->jd", np.array([0.95, 0.95, 0.95]), A)
+    P[lift, 1] += 0.025
+    sites = list(SITES)
+    bones = [roles[C.SITE_BONE[s]] for s in sites]
+    axes, cal = [], []
+    for s, j in zip(sites, bones):
+        side = s.split("_")[0]
+        if s in ("hip", "chest", "head"):
+            ax, away = np.array([0, 1.0, 0]), np.array([0, 0, -1.0 if s == "hip" else 1.0])
+        elif s.endswith("hand"):
+            ax, away = p[roles[f"{side}_hand"]] - p[roles[f"{side}_forearm"]], np.array([0, 1.0, 0])
+        else:
+            ax, away = p[roles[f"{side}_toes"]] - p[roles[f"{side}_foot"]], np.array([0, 1.0, 0])
+        ax = ax / np.linalg.norm(ax)
+        away = away - (away @ ax) * ax
+        a0, r0 = C.SITE_DISTANCE[s]
+        axes.append(ax)
+        cal.append(P[j] + a0 * ax + r0 * away / np.linalg.norm(away))
+    axes, cal = np.array(axes), np.array(cal)
+    c, r, Pf, _, _, dy = C.place_actor(cal, bones, sites, axes, p, ch.skeleton.parents, chain, 1.0,
+                                       np.zeros(3) + 0.03, r0=0.95, lift=lift)
+    assert 0.8 * 0.025 < dy < 1.02 * 0.025
+    assert np.allclose(r, 0.95, atol=0.02) and np.linalg.norm(c) < 0.02
+    assert Pf[roles["left_hand"], 1] - Pf[roles["chest"], 1] == pytest.approx(
+        P[roles["left_hand"], 1] - P[roles["chest"], 1], abs=0.006)
+    # without the lift, the same hold leaves the hands 2.5 cm off their strap sites
+    *_, rms_fixed = C.place_actor(cal, bones, sites, axes, p, ch.skeleton.parents, chain, 1.0,
+                                  np.zeros(3) + 0.03, r0=0.95)[:4]
+    *_, rms_lift = C.place_actor(cal, bones, sites, axes, p, ch.skeleton.parents, chain, 1.0,
+                                 np.zeros(3) + 0.03, r0=0.95, lift=lift)[:4]
+    assert rms_lift < 0.5 * rms_fixed
+
+
 def test_a_calibration_pose_no_actor_fits_measures_no_proportions():
     """Sensors that sit where no T-posed actor would put them (a hold far from
     the transmitter in a distorted, noisy field) give an actor fit many sigma

@@ -225,6 +225,31 @@ def test_shoulders_are_a_persons_where_the_take_cannot_tell(punch):
     assert m["shoulder_cm"] < m["shoulder_model_cm"] - 1.0
 
 
+def test_the_hold_raises_shoulders_lower_than_the_actors(walk, monkeypatch):
+    """Onto the actor's rig with the shoulders 3 cm lower on the trunk (and
+    legs 0.8x, so it is not the actor's body): the hold's hands read the
+    actor's shoulders back to within 1 cm, the actor model carries the lift,
+    and the arms' angles are nearer the truth's than with the character's
+    shoulders (the lift held at 0). On the actor's own rig nothing is lifted."""
+    from mocap7.solve import calibrate as C
+    truth, actor, streams = walk
+    ch = RT.actor_model(scaled_character(actor, legs=0.8), {}, lift_m=-0.03)
+    assert _seg(ch, "chest", "left_upper_arm") != pytest.approx(_seg(actor, "chest", "left_upper_arm"))
+    res = _solve(streams, ch)
+    lift = res.report["calibration"]["actor"]["shoulder_lift_m"]
+    assert lift == pytest.approx(0.03, abs=0.01)
+    arms = ("left_upper_arm", "right_upper_arm", "left_forearm", "right_forearm")
+    monkeypatch.setattr(C, "SHOULDER_LIFT_SIGMA", 1e-6)
+    low = _solve(streams, ch)
+    assert low.report["calibration"]["actor"]["shoulder_lift_m"] == 0.0
+    e, e_low = (evaluate_retarget(r.motion, truth, ch.roles) for r in (res, low))
+    assert (sum(e["mpsae_per_segment_deg"][k] for k in arms)
+            < sum(e_low["mpsae_per_segment_deg"][k] for k in arms) - 4 * 1.5)
+    monkeypatch.undo()
+    own = _solve(streams, actor).report["calibration"]["actor"]
+    assert own["shoulder_lift_m"] == 0.0
+
+
 def test_the_root_follows_planted_feet_across_only():
     """Where a foot is planted the root moves by its ankle's offset from its
     pin (both feet: their mean by weight), between contacts along a line, not

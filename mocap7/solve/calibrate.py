@@ -390,6 +390,9 @@ RATIO_PRIOR_SIGMA = 0.15      # actor/character ratios are near 1 unless the dat
 FIT_TRUST_SIGMA = 3.0         # an actor fit worse than this (rms of the strap sites' residuals) measures no proportions
 RATIO_SNAP = 0.12             # at most 12 %: the character's own proportions (the sensors cannot tell finer:
                               # field distortion far from the transmitter bends a T-pose by several cm)
+SHOULDER_LIFT_SIGMA = 0.03    # metres: how far a person's shoulders may sit above or below a character's on the
+                              # trunk (rigs place them 0.74-0.79 of the hips-to-head height: 2.5 cm on a 1.7 m actor)
+SHOULDER_LIFT_SNAP = 0.015    # metres: a person's body (maybe the actor's own rig) keeps its own shoulders within this
 
 
 def snap_tolerance(range_m: float) -> float:
@@ -476,7 +479,7 @@ def levenberg_marquardt(fun, x0, iters: int = 200, tol: float = 1e-10):
 
 
 def place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c0, fit_ratios=True, iters=20,
-                r0: float = 1.0, fit_yaw: bool = False, distances=None, return_cost: bool = False):
+                r0: float = 1.0, fit_yaw: bool = False, distances=None, return_cost: bool = False, lift=None):
     """Fit the actor at calibration: the skeleton's placement c and the
     actor/character ratios of legs, arms and spine, from the sensors and the
     strap sites' distances (least squares, Gauss-Newton).
@@ -491,13 +494,18 @@ def place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c0, 
     one another: the character's proportions are not the actor's (the default character's arms
     are 8 % longer against its legs than the shared clips' actor's, its trunk 17 %; holding them
     to the legs' made every solve onto another character worse). Returns (c, ratios (3,), actor T-pose positions (J, 3) without
-    c, rms, A) -- and the yaw (radians) last when fit_yaw."""
+    c, rms, A) -- and the yaw (radians) when fit_yaw, then the lift (metres) when lift is given.
+    lift (J,) bool: the joints the arms' height moves (arm_lift_joints): the shoulders' height on
+    the trunk is fitted too (SHOULDER_LIFT_SIGMA about the character's), from the hand sensors'
+    distances off the arms' line; the positions returned include it."""
     A = chain_matrix(gpos_T, parents, chain)
     a_r = np.array(distances if distances is not None else [SITE_DISTANCE[s] for s in sites]) * scale
     sa, sr = SITE_SIGMA
     bones = np.asarray(bones)
 
     centre = cal_pos.mean(axis=0)
+    i_lift = 6 + int(fit_yaw)
+    lifted = None if lift is None else np.asarray(lift, dtype=bool)[bones]
 
     def residual(x):
         c, r = x[:3], x[3:6]
@@ -508,6 +516,8 @@ def place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c0, 
             pos = centre + np.stack([cy * d[:, 0] + sy * d[:, 2], d[:, 1], -sy * d[:, 0] + cy * d[:, 2]], -1)
         P = np.einsum("k,kjd->jd", r, A)
         v = pos - c - P[bones]
+        if lifted is not None:
+            v[lifted, 1] -= x[i_lift]
         along = np.sum(v * axes, axis=-1)
         rad = np.linalg.norm(v - along[:, None] * axes, axis=-1)
         res = [(along - a_r[:, 0]) / sa, (rad - a_r[:, 1]) / sr]
@@ -515,9 +525,12 @@ def place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c0, 
         res.append((r - r0) / ((RATIO_PRIOR_SIGMA * r0) if fit_ratios else 1e-6))
         if fit_yaw:
             res.append(np.array([x[6] / YAW_PRIOR_RAD]))
+        if lifted is not None:
+            res.append(np.array([x[i_lift] / SHOULDER_LIFT_SIGMA]))
         return np.concatenate(res)
 
-    x = np.concatenate([np.asarray(c0, dtype=float), np.full(3, float(r0))] + ([np.zeros(1)] if fit_yaw else []))
+    x = np.concatenate([np.asarray(c0, dtype=float), np.full(3, float(r0))] + ([np.zeros(1)] if fit_yaw else [])
+                       + ([np.zeros(1)] if lift is not None else []))
     # Levenberg-Marquardt (a clipped Gauss-Newton overshot into a worse basin on bodies of other
     # proportions: a 0.915 leg ratio fitted as 0.934 at 3.7 sigma)
     x = levenberg_marquardt(residual, x)
@@ -526,8 +539,18 @@ def place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c0, 
         return float(res @ res)
     c, r = x[:3], x[3:6]
     n_site = 2 * len(sites)
-    out = (c, r, np.einsum("k,kjd->jd", r, A), float(np.sqrt(np.mean(res[:n_site] ** 2))), A)
-    return out + (float(x[6]),) if fit_yaw else out
+    P = np.einsum("k,kjd->jd", r, A)
+    if lift is not None:
+        P[np.asarray(lift, dtype=bool), 1] += x[i_lift]
+    out = (c, r, P, float(np.sqrt(np.mean(res[:n_site] ** 2))), A)
+    out = out + (float(x[6]),) if fit_yaw else out
+    return out + (float(x[i_lift]),) if lift is not None else out
+
+
+def arm_lift_joints(skel, roles: dict) -> np.ndarray:
+    """(J,) bool: the joints that rise with the shoulders (both upper arms and all below them)."""
+    ua = [roles[f"{s}_upper_arm"] for s in ("left", "right")]
+    return np.array([any(u in skel.chain(j) for u in ua) for j in range(skel.n)])
 
 
 # ------------------------------------------------------------------ the calibration of a take
@@ -624,6 +647,17 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True, pose:
     notes.append(f"heading refined by {np.degrees(yaw):+.2f} deg from the hand line")
     c, r_fit, _, rms, A = place_actor(cal_pos[use], [bones[k] for k in use], [sites[k] for k in use], axes,
                                         gpos_T, character.skeleton.parents, chain, scale, c, r0=r0, distances=dist)
+    # the shoulders' height on the trunk, where the body is not the character's own: the hand sensors
+    # say it where the arms are held out level (a T-pose; hanging, in an N-pose, their height is the
+    # arms' turn, measured below). Rigs place them 0.74-0.79 of the hips-to-head height: onto the
+    # embedded default, the shared captures' actor's read 2.2-3.3 cm higher than the default's (their
+    # MPSAE onto it 5.49 -> 4.92 deg); on the actor's own rig within 0.4 cm (1.0 at 3 m)
+    lift, lift_fit = arm_lift_joints(character.skeleton, roles), 0.0
+    if pose == "T" and rms <= FIT_TRUST_SIGMA and not (own_body and np.all(np.abs(r_fit - 1.0) < RATIO_SNAP)):
+        c, r_fit, _, rms, A, lift_fit = place_actor(cal_pos[use], [bones[k] for k in use],
+                                                    [sites[k] for k in use], axes, gpos_T,
+                                                    character.skeleton.parents, chain, scale, c, r0=r0,
+                                                    distances=dist, lift=lift)
     # -- retarget (issue 14): a person's body whose three ratios are all within RATIO_SNAP of 1 is
     # taken as the actor's own (as before: the sensors far from the transmitter or in a harsh field
     # measure up to 10 % off); otherwise within what the sensors can tell at the hold's range
@@ -638,18 +672,26 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True, pose:
     else:
         r_used = np.where(np.abs(r_fit - 1.0) < snap, 1.0, r_fit)
     # -- end retarget
+    lift_used = 0.0 if own_body and abs(lift_fit) < SHOULDER_LIFT_SNAP else lift_fit
     if rms > FIT_TRUST_SIGMA:
         # the sensors do not sit where any actor in a T-pose would put them (a hold far from
         # the transmitter, a noisy or moving one): its proportions are not a measurement
         r_used = np.ones_like(r_fit)
+        lift_used = 0.0
         notes.append(f"the calibration pose fits the actor poorly (strap-site residual rms {rms:.2f} sigma, "
                      f"more than {FIT_TRUST_SIGMA:g}): the character's own proportions are used")
-    if np.any(r_used != r_fit):
-        # re-place with the snapped ratios held fixed
+    def scaled(A, r):
+        P = _scaled_tpose(A, r)
+        if lift_used:
+            P[lift, 1] += lift_used
+        return P
+
+    if np.any(r_used != r_fit) or lift_used != lift_fit:
+        # re-place with the snapped ratios (and the shoulders' height) held fixed
         c, _, _, rms, _ = place_actor(cal_pos[use], [bones[k] for k in use], [sites[k] for k in use], axes,
-                                        _scaled_tpose(A, r_used), character.skeleton.parents, chain, scale, c,
+                                        scaled(A, r_used), character.skeleton.parents, chain, scale, c,
                                         fit_ratios=False, distances=dist)
-    P_act = _scaled_tpose(A, r_used)
+    P_act = scaled(A, r_used)
     if pose == "N":
         # the arms as they hang: each turned from the T-pose to point at its hand sensor (the
         # sensor sits a few centimetres off the arm's line, on the back of the hand: the turn is
@@ -678,7 +720,8 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True, pose:
         P_act = _scaled_tpose(A, r_used)
     notes.append(f"actor fitted among the sensors (strap-site residual rms {rms:.2f} sigma); "
                  f"ratios leg/arm/spine measured {r_fit[0]:.3f}/{r_fit[1]:.3f}/{r_fit[2]:.3f}, "
-                 f"used {r_used[0]:.3f}/{r_used[1]:.3f}/{r_used[2]:.3f}")
+                 f"used {r_used[0]:.3f}/{r_used[1]:.3f}/{r_used[2]:.3f}"
+                 + (f"; shoulders {lift_used * 100:+.1f} cm on the trunk" if lift_used else ""))
     mount_off = np.zeros((len(sites), 3))
     mount_rot = np.tile(Q.IDENTITY, (len(sites), 1))
     for k, s in enumerate(sites):
@@ -710,6 +753,7 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True, pose:
              "fit_rms_sigma": round(float(rms), 3),
              "leg_ratio_measured": float(r_fit[0]), "arm_ratio_measured": float(r_fit[1]),
              "spine_ratio_measured": float(r_fit[2]),
+             "shoulder_lift_measured_m": float(lift_fit), "shoulder_lift_m": float(lift_used),
              "hand_sensor_span_m": float(np.linalg.norm(cal_pos[sites.index("left_hand")] - cal_pos[sites.index("right_hand")]))}
     ratios = {"leg": float(r_used[0]), "arm": float(r_used[1]), "spine": float(r_used[2])}
     cal_obj = Calibration(window=(a, b), R_wt=R_wt, t_wt=t_wt, mount_rot=mount_rot, mount_off=mount_off,

@@ -254,15 +254,25 @@ def _positions(sk, world):
     return P
 
 
-def actor_model(template, ratios: dict):
+def actor_model(template, ratios: dict, lift_m: float = 0.0):
     """The actor model: the template scaled per chain by the calibration's
-    leg / arm / spine ratios (calibrate.chain_of_joints; the same body the
-    mounts were measured against). The template itself at ratios 1."""
+    leg / arm / spine ratios (calibrate.chain_of_joints), its shoulders
+    lift_m higher on the trunk (the calibration's shoulder_lift_m): the same
+    body the mounts were measured against. The template itself at ratios 1
+    and no lift."""
     r = np.array([ratios.get("leg", 1.0), ratios.get("arm", 1.0), ratios.get("spine", 1.0)], dtype=float)
-    if np.all(r == 1.0):
+    if np.all(r == 1.0) and not lift_m:
         return template
-    chain = chain_of_joints(template.skeleton, template.roles)
-    out = with_bone_scales(template, r[chain], foot=float(r[0]), root_scale=float(r[0]))
+    out = template
+    if not np.all(r == 1.0):
+        chain = chain_of_joints(template.skeleton, template.roles)
+        out = with_bone_scales(template, r[chain], foot=float(r[0]), root_scale=float(r[0]))
+    if lift_m:
+        sk, rl = out.skeleton, out.roles
+        grot_T, P0 = out.tpose_fk()
+        up = np.array([0.0, lift_m / sk.units_m, 0.0])
+        goal = {f"{x}_{k}": P0[rl[f"{x}_{k}"]] + up for x in SIDES for k in LIMB_JOINTS["arm"]}
+        out = with_offsets(out, _offsets(sk, grot_T, _bones_to(out, goal, _segments(trunk=False, legs=False), grot_T)))
     out.name = f"actor model of {template.name}"
     return out
 
