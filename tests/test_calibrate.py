@@ -251,3 +251,23 @@ def test_a_calibration_pose_no_actor_fits_measures_no_proportions():
     raw.pos[a:b] += off
     r = solve_streams(raw, default_character(), SolveOptions(calibration=f"{a / s.rate_hz:g}-{b / s.rate_hz:g}"))
     assert any("calibration pose fits poorly" in w for w in r.report["warnings"])
+
+
+def test_the_instep_sits_where_it_does_by_the_foot_whatever_the_foot_bones_lean():
+    """The documented instep strap (PLACES's 0.027 m along, 0.075 m away from
+    the foot bone of the rig it was set on, 39 deg below horizontal) is a
+    place on the foot: on a flatter foot bone (the embedded default's, 18
+    deg) its distances put the sensor at the same height over the ankle and
+    as far ahead, not 2 cm higher and nearer."""
+    def axis(deg):
+        return np.array([0.0, -np.sin(np.radians(deg)), np.cos(np.radians(deg))])
+
+    def at(deg):
+        a = axis(deg)
+        along, away = C.place_distance("foot", "instep", a)
+        n = np.array([0.0, 1.0, 0.0]) - a[1] * a
+        return along * a + away * n / np.linalg.norm(n)
+
+    assert C.place_distance("foot", "instep", axis(39.6)) == pytest.approx(C.PLACES["foot"]["instep"], abs=0.001)
+    for deg in (18.0, 39.6, 50.0):
+        assert at(deg) == pytest.approx([0.0, 0.0406, 0.0686], abs=1e-4)

@@ -85,15 +85,19 @@ PLACE_SWITCH_CHI2 = 4.0   # another place must explain the hold this much better
 PLACE_SWITCH_SHARE = 0.6  # ... and leave at most this share of its residual (a distorted field leaves much)
 
 
-#: the heel and the outer ankle from the ankle joint of a foot standing flat (metres, 1.75 m actor:
-#: up, out to the side, forward)
-FOOT_PLACE_M = {"heel": (-0.035, 0.0, -0.065), "ankle": (0.02, 0.045, 0.0)}
+#: the instep, the heel and the outer ankle from the ankle joint of a foot standing flat (metres,
+#: 1.75 m actor: up, out to the side, forward). The instep is PLACES's (0.027, 0.075) on the
+#: Bandai-Namco rig's foot bone (39 deg below horizontal), where the strap distances were set:
+#: read along the bone itself, a flatter foot bone (the embedded default's, 18 deg) put the
+#: actor's ankle 2.2 cm lower and 2 cm nearer under the sensor, and the ankle's target swung
+#: with the foot's pitch (onto the default, the walk capture's legs 6.2 -> 3.6 deg MPSAE)
+FOOT_PLACE_M = {"heel": (-0.035, 0.0, -0.065), "ankle": (0.02, 0.045, 0.0), "instep": (0.0406, 0.0, 0.0686)}
 
 
 def place_distance(kind: str, place: str, axis: np.ndarray) -> tuple:
     """A place's (along, away) distances from its bone axis (T-pose world, unit; metres for a
-    1.75 m actor): PLACES's, but for the heel and the outer ankle from where they sit by the
-    foot (FOOT_PLACE_M) against this skeleton's foot axis."""
+    1.75 m actor): PLACES's, but for the feet's from where they sit by the foot (FOOT_PLACE_M)
+    against this skeleton's foot axis."""
     if kind == "foot" and place in FOOT_PLACE_M:
         up, out, fwd = FOOT_PLACE_M[place]
         v = np.array([out, up, fwd])
