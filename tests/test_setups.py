@@ -315,3 +315,26 @@ def test_simulate_setup_options(clip, tmp_path):
         r = subprocess.run([MOCAP7, "simulate", truth, "-o", str(tmp_path / "b.m7"), *bad],
                            capture_output=True, text=True)
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (bad, r.stderr)
+
+
+@pytest.mark.parametrize("name", ["walk_normal", "punch_normal"])
+def test_first_hold_is_the_pick_of_all_holds_reading_fewer(name, monkeypatch):
+    """first_hold reads the still windows lazily but picks what pick_hold(find_holds(...)) picks:
+    with and without the sites, with no marker, a marker at the hold, one past every hold; a take
+    of two copies of the fixture has two holds and the first is read alone."""
+    s = m7log.read_streams(str(FIXTURES / f"{name}.m7"))
+    for hemisphere, sites in ((True, list(s.sites)), (False, None)):
+        cs, _, _ = CL.clean(s, hemisphere=hemisphere)
+        pos = np.concatenate([cs.pos, cs.pos])
+        holds = SU.find_holds(pos, cs.rate_hz, "auto", sites=sites)
+        assert len(holds) >= 2
+        for near in (None, holds[0].window[0] + 3, holds[-1].window[1] + 5, len(pos) - 1):
+            want = SU.pick_hold(holds, near, cs.rate_hz)
+            got = SU.first_hold(pos, cs.rate_hz, "auto", near, sites=sites)
+            assert (got.window, got.pose, got.cost) == (want.window, want.pose, want.cost)
+        calls = []
+        keep = SU._read_window
+        monkeypatch.setattr(SU, "_read_window", lambda *a: calls.append(a[2:4]) or keep(*a))
+        SU.first_hold(pos, cs.rate_hz, "auto", None, sites=sites)
+        monkeypatch.undo()
+        assert calls == [holds[0].window]

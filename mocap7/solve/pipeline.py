@@ -67,11 +67,11 @@ def calibration_window(s: SensorStreams, opts: SolveOptions) -> tuple[tuple[int,
             raise CalibrationError("the take has no calibration marker (press Enter during `record`, "
                                    "or give --calibration auto or START-END in seconds)")
         near = marks[0] if marks else None
-        hd = SU.pick_hold(SU.find_holds(s.pos, s.rate_hz, want, sites=list(s.sites)), near, s.rate_hz)
+        hd = SU.first_hold(s.pos, s.rate_hz, want, near, sites=list(s.sites))
         if hd is not None:
             return hd.window, ("marker" if marks else "auto"), hd.pose
         if want != "auto":
-            alt = SU.pick_hold(SU.find_holds(s.pos, s.rate_hz, "auto", sites=list(s.sites)), near, s.rate_hz)
+            alt = SU.first_hold(s.pos, s.rate_hz, "auto", near, sites=list(s.sites))
             if alt is not None:
                 other = {"T": "N", "N": "T"}[want]
                 raise CalibrationError(f"the calibration hold ({alt.window[0] / s.rate_hz:.1f}-"

@@ -347,17 +347,42 @@ def find_holds(pos: np.ndarray, rate_hz: float, pose: str = "auto", min_s: float
     on the true hemisphere branches; without, each stretch's branch sign is chosen here, per hold,
     so the body is whole, and the roles are read off the hold. Returns [Hold] in time order."""
     up = np.array([0.0, 0.0, -1.0]) if up is None else up
-    out = []
-    for a, b in runs(still_mask(pos, rate_hz), min_s * rate_hz):
-        P = np.median(pos[a:b], axis=0)
-        if sites is None:
-            after = pos[b:b + int(round(MOTION_S * rate_hz)):max(1, int(round(rate_hz / 10)))]
-            hd = _read_signs(P, up, (a, b), pose, after)
-        else:
-            hd = read_hold_as(P, up, sites, (a, b), pose)
-        if hd is not None:
-            out.append(hd)
-    return out
+    reads = (_read_window(pos, rate_hz, a, b, up, pose, sites) for a, b in runs(still_mask(pos, rate_hz), min_s * rate_hz))
+    return [hd for hd in reads if hd is not None]
+
+
+def _read_window(pos, rate_hz, a, b, up, pose, sites):
+    """The Hold still frames [a, b) read as (find_holds), or None."""
+    P = np.median(pos[a:b], axis=0)
+    if sites is None:
+        after = pos[b:b + int(round(MOTION_S * rate_hz)):max(1, int(round(rate_hz / 10)))]
+        return _read_signs(P, up, (a, b), pose, after)
+    return read_hold_as(P, up, sites, (a, b), pose)
+
+
+def first_hold(pos: np.ndarray, rate_hz: float, pose: str = "auto", near: int | None = None,
+               min_s: float = HOLD_MIN_S, up: np.ndarray | None = None, sites=None):
+    """pick_hold(find_holds(pos, rate_hz, pose, min_s, up, sites), near, rate_hz), reading only
+    the still windows the pick needs, in the order it prefers them (a take of an hour has
+    thousands of still moments; without the sites each reading tries up to 2^7 hemisphere signs)."""
+    up = np.array([0.0, 0.0, -1.0]) if up is None else up
+    windows = list(runs(still_mask(pos, rate_hz), min_s * rate_hz))
+    read: dict = {}
+
+    def hold(i):
+        if i not in read:
+            read[i] = _read_window(pos, rate_hz, *windows[i], up, pose, sites)
+        return read[i]
+
+    if near is not None:
+        for i, (a, b) in enumerate(windows):
+            if (a - 2 <= near < b or 0 <= a - near <= 2 * rate_hz) and hold(i) is not None:
+                return read[i]
+    for i, (a, b) in enumerate(windows):
+        if b - a >= rate_hz and hold(i) is not None:
+            return read[i]
+    holds = [hd for hd in (hold(i) for i in range(len(windows))) if hd is not None]
+    return max(holds, key=lambda hd: hd.window[1] - hd.window[0]) if holds else None
 
 
 NEAR_TRANSMITTER_M = 1.6   # a sensor this close to the transmitter may be near the body on both branches
@@ -441,8 +466,7 @@ def identify(cs, claimed: tuple, pose: str = "auto", near: int | None = None) ->
     first is taken provisionally and `mirror` holds the other."""
     claimed = tuple(claimed)
     S = len(claimed)
-    holds = find_holds(cs.pos, cs.rate_hz, pose)
-    hd = pick_hold(holds, near, cs.rate_hz)
+    hd = first_hold(cs.pos, cs.rate_hz, pose, near)
     if hd is None:
         return SiteMap(claimed, claimed, "log", notes=["no hold read as a standing body: the log's sites are used"])
     notes = []
