@@ -5,6 +5,7 @@ leaves a shuffle or a shift of weight alone."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from mocap7.solve import targets as TG
 
@@ -58,3 +59,49 @@ def test_a_shuffle_is_not_a_brief_contact():
     brief: list = []
     TG.planted_frames(p, rate, brief)
     assert not brief[0].any()
+
+
+def _pin_contacts_one_by_one(p_ankle, planted, rate_hz, drift_s):
+    """pin_contacts as it was written first, a contact at a time (the reference)."""
+    F = p_ankle.shape[0]
+    edges = np.diff(np.concatenate([[0], planted.astype(int), [0]]))
+    starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
+    out, wgt, anchor = p_ankle.copy(), np.zeros(F), np.zeros((F, 3))
+    n = max(int(round(0.1 * rate_hz)), 1)
+    k = max(int(round(drift_s * rate_hz)), 1) | 1 if drift_s is not None else F + 1
+    for s0, s1 in zip(starts, ends):
+        if s1 - s0 < 3:
+            continue
+        m = TG.contact_anchor(p_ankle[s0:s1], k)
+        lo, hi = max(0, s0 - n), min(F, s1 + n)
+        m = np.concatenate([np.repeat(m[:1], s0 - lo, axis=0), m, np.repeat(m[-1:], hi - s1, axis=0)])
+        ramp = np.ones(hi - lo)
+        if s0 > lo:
+            ramp[:s0 - lo] = np.arange(1, s0 - lo + 1) / (s0 - lo + 1)
+        if hi > s1:
+            ramp[s1 - lo:] = np.arange(hi - s1, 0, -1) / (hi - s1 + 1)
+        ramp = 0.5 - 0.5 * np.cos(np.pi * ramp)
+        upd = ramp > wgt[lo:hi]
+        anchor[lo:hi][upd] = m[upd]
+        wgt[lo:hi] = np.maximum(wgt[lo:hi], ramp)
+    on = np.flatnonzero(wgt)
+    out[on] = out[on] * (1 - wgt[on, None]) + anchor[on] * wgt[on, None]
+    return out, wgt
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_pin_contacts_at_once_is_the_contact_by_contact_pin(seed):
+    """All contacts at once, as one at a time: contacts of 1-2 frames (not pinned), contacts
+    closer than a blend (the blends meet), at the take's ends, longer than the drift window."""
+    rng = np.random.default_rng(seed)
+    rate = (30.0, 100.0, 120.0)[seed % 3]
+    F = 3000
+    runs = rng.choice([1, 2, 3, 4, 8, 15, 40, 400], size=400)
+    planted = np.repeat(np.arange(len(runs)) % 2 == seed % 2, runs)[:F]
+    p = np.cumsum(rng.normal(scale=0.01, size=(len(planted), 3)), axis=0) + 2.0
+    for drift in (None, 0.5, TG.FOOT_DRIFT_S):
+        got, w = TG.pin_contacts(p, planted, rate, drift_s=drift)
+        ref, w_ref = _pin_contacts_one_by_one(p, planted, rate, drift)
+        assert np.allclose(w, w_ref, atol=1e-12, rtol=0)
+        assert np.allclose(got, ref, atol=1e-9, rtol=0)
+    assert not TG.pin_contacts(p, np.zeros(len(p), bool), rate)[1].any()

@@ -300,35 +300,65 @@ def pin_contacts(p_ankle, planted, rate_hz, inplace=False, drift_s: float | None
     position, or in a contact longer than drift_s its mean over that time
     (a foot that stands for seconds shifts and rolls a little with the
     weight on it: a pin to the whole contact's mean bends a straight knee by
-    its error; None: the whole contact's mean); the transition blends over
-    0.1 s (a raised cosine). Returns the targets (into p_ankle when
-    inplace) and the contact weights (F,) (1 planted, 0 free)."""
+    its error; None: the whole contact's mean; contact_anchor); the
+    transition blends over 0.1 s (a raised cosine) to the anchor held at the
+    contact's ends; where two contacts' blends meet, the one that weighs
+    more (the earlier on a tie). Returns the targets (into p_ankle when
+    inplace) and the contact weights (F,) (1 planted, 0 free).
+
+    All contacts at once: the anchors from one running sum of the take (a
+    frame's window cut at its contact's ends), each free frame weighed by
+    the nearest contact before it and the nearest after it (a farther one's
+    blend is lower)."""
     F = p_ankle.shape[0]
-    edges = np.diff(np.concatenate([[0], planted.astype(int), [0]]))
-    starts = np.nonzero(edges == 1)[0]
-    ends = np.nonzero(edges == -1)[0]
+    edges = np.diff(np.concatenate([[0], planted.astype(np.int8), [0]]))
+    starts = np.flatnonzero(edges == 1)
+    ends = np.flatnonzero(edges == -1)
+    long_ = ends - starts >= 3
+    s0, s1 = starts[long_], ends[long_]
     out = p_ankle if inplace else p_ankle.copy()
     wgt = np.zeros(F)
-    anchor = np.zeros((F, 3))
+    if len(s0) == 0:
+        return out, wgt
     n = max(int(round(0.1 * rate_hz)), 1)
     k = max(int(round(drift_s * rate_hz)), 1) | 1 if drift_s is not None else F + 1
-    for s0, s1 in zip(starts, ends):
-        if s1 - s0 < 3:
-            continue
-        m = contact_anchor(p_ankle[s0:s1], k)
-        lo, hi = max(0, s0 - n), min(F, s1 + n)
-        # the anchor held at its ends through the blends
-        m = np.concatenate([np.repeat(m[:1], s0 - lo, axis=0), m, np.repeat(m[-1:], hi - s1, axis=0)])
-        ramp = np.ones(hi - lo)
-        r_in = np.arange(1, s0 - lo + 1) / (s0 - lo + 1) if s0 > lo else np.empty(0)
-        r_out = np.arange(hi - s1, 0, -1) / (hi - s1 + 1) if hi > s1 else np.empty(0)
-        ramp[:s0 - lo] = r_in
-        if hi > s1:
-            ramp[s1 - lo:] = r_out
-        ramp = 0.5 - 0.5 * np.cos(np.pi * ramp)
-        upd = ramp > wgt[lo:hi]
-        anchor[lo:hi][upd] = m[upd]
-        wgt[lo:hi] = np.maximum(wgt[lo:hi], ramp)
+    csum = np.zeros((F + 1, 3))
+    np.cumsum(p_ankle, axis=0, out=csum[1:])
+    # inside the contacts: the contact's mean, or the centred mean over k frames cut at its ends
+    L = s1 - s0
+    cid = np.repeat(np.arange(len(s0)), L)
+    f_in = np.arange(len(cid)) - np.repeat(np.cumsum(L) - L, L) + s0[cid]
+    short = (L <= k)[cid]
+    lo = np.where(short, s0[cid], np.maximum(f_in - k // 2, s0[cid]))
+    hi = np.where(short, s1[cid], np.minimum(f_in + k // 2 + 1, s1[cid]))
+    anchor = np.zeros((F, 3))
+    anchor[f_in] = (csum[hi] - csum[lo]) / (hi - lo)[:, None]
+    wgt[f_in] = 1.0
+    first, last = anchor[s0], anchor[s1 - 1]
+    # between them: the raised-cosine blends of the contact before and the contact after
+    free = np.ones(F, dtype=bool)
+    free[f_in] = False
+    f = np.flatnonzero(free)
+    left = np.searchsorted(s1, f, side="right") - 1            # the last contact ended at or before f
+    right = np.searchsorted(s0, f, side="right")                # the first contact starting after f
+    w_left, w_right = np.zeros(len(f)), np.zeros(len(f))
+    has = left >= 0
+    c = left[has]
+    top = np.minimum(F, s1[c] + n)
+    w_left[has] = np.clip((top - f[has]) / (top - s1[c] + 1), 0.0, None)
+    has = right < len(s0)
+    c = right[has]
+    bot = np.maximum(0, s0[c] - n)
+    w_right[has] = np.clip((f[has] - bot + 1) / (s0[c] - bot + 1), 0.0, None)
+    w_left = 0.5 - 0.5 * np.cos(np.pi * w_left)
+    w_right = 0.5 - 0.5 * np.cos(np.pi * w_right)
+    take_right = w_right > w_left
+    wf = np.where(take_right, w_right, w_left)
+    on = wf > 0.0
+    f, wf, take_right = f[on], wf[on], take_right[on]
+    left, right = left[on], right[on]
+    anchor[f] = np.where(take_right[:, None], first[np.minimum(right, len(s0) - 1)], last[np.maximum(left, 0)])
+    wgt[f] = wf
     # the target blends to the anchor (all three coordinates; the floor lift comes later, per
     # block), only where a contact weighs: elsewhere it is the sensor's position itself
     on = np.flatnonzero(wgt)
