@@ -63,12 +63,15 @@ def _span(v: str | None, site: str) -> tuple:
                    "to END s (default: the end) (repeatable).")
 @click.option("--hold-distance", "hold_distance", type=float, default=None, metavar="M",
               help="Put the transmitter so the calibration hold is M metres from it (its farthest sensor).")
+@click.option("--arms-down", "arms_down", type=float, default=0.0, show_default=True, metavar="DEG",
+              help="A T-pose held with the arms DEG below horizontal (people droop them).")
 @click.option("--no-marker", is_flag=True, help="No calibration marker in the log (nobody pressed Enter).")
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 @domain_errors
 def simulate_cmd(clip: str, take: str, truth: str | None, raw: str | None, poses: str | None, noise: str,
                  seed: int, rate_hz: float | None, calibration_s: float, blend_s: float, pose: str, straps,
-                 plug: str | None, loose, frozen, hold_distance: float | None, no_marker: bool, force: bool) -> None:
+                 plug: str | None, loose, frozen, hold_distance: float | None, arms_down: float, no_marker: bool,
+                 force: bool) -> None:
     """Simulate a Flock of Birds take of a BVH clip: a T-pose hold, a blend,
     then the clip, seen by 7 sensors (hip, chest, head, hands, feet) with the
     real unit's frame, 14-bit words, hemisphere flips, range-dependent noise,
@@ -84,6 +87,7 @@ def simulate_cmd(clip: str, take: str, truth: str | None, raw: str | None, poses
     from mocap7.truth.simulate import Setup, simulate, write_outputs
 
     setup = Setup(pose=pose, straps=_pairs(straps, "--strap"), hold_distance_m=hold_distance, marker=not no_marker,
+                  arms_down_deg=arms_down,
                   loose={k: float(v) if v else 10.0 for k, v in _pairs(loose, "--loose", optional=True).items()})
     setup.frozen = {k: _span(v, k) for k, v in _pairs(frozen, "--frozen", optional=True).items()}
     if plug:

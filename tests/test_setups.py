@@ -11,7 +11,7 @@ from conftest import FIXTURES, ROOT
 
 from mocap7 import quat as Q
 from mocap7.character.model import character_from_skeleton
-from mocap7.errors import CalibrationError, DataError, EXIT_DATA, EXIT_GATE
+from mocap7.errors import CalibrationError, DataError, EXIT_DATA, EXIT_GATE, UsageError
 from mocap7.formats import bvh
 from mocap7.jobs.setup_check import check_take, setup_check
 from mocap7.skeleton import Motion
@@ -338,3 +338,22 @@ def test_first_hold_is_the_pick_of_all_holds_reading_fewer(name, monkeypatch):
         SU.first_hold(pos, cs.rate_hz, "auto", None, sites=sites)
         monkeypatch.undo()
         assert calls == [holds[0].window]
+
+
+def test_a_t_pose_with_drooping_arms_is_calibrated_as_held(clip, char, plugged_right, tmp_path, monkeypatch):
+    """People hold a T-pose's arms a little low. Read as level, arms 7 deg down put the wrists
+    7 cm off their sensors' mounts and the take's elbows wrong (MPJPE 2.58 cm against 1.69 for the level
+    hold's); turned to point at the hand sensors, as an N-pose's arms are, the take solves as the
+    level hold does, and the report says how the arms were held."""
+    from mocap7.solve import calibrate as C
+    p, sim = take_of(tmp_path, clip, "droop", arms_down_deg=7.0)
+    res = solve(p, char)
+    notes = res.report["calibration"]["notes"]
+    held = [n for n in notes if "arm held" in n]
+    assert len(held) == 2 and all(" 7." in n or " 6." in n for n in held), held
+    assert mpjpe(res, sim) <= plugged_right + 0.3
+    monkeypatch.setattr(C, "T_TURN_MIN_DEG", 90.0)
+    level = solve(p, char)
+    assert mpjpe(level, sim) > mpjpe(res, sim) + 0.5
+    with pytest.raises(UsageError):
+        Setup(pose="N", arms_down_deg=5.0).check()

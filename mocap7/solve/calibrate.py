@@ -696,25 +696,30 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True, pose:
                                         scaled(A, r_used), character.skeleton.parents, chain, scale, c,
                                         fit_ratios=False, distances=dist)
     P_act = scaled(A, r_used)
-    if pose == "N":
-        # the arms as they hang: each turned from the T-pose to point at its hand sensor (the
-        # sensor sits a few centimetres off the arm's line, on the back of the hand: the turn is
-        # corrected by that angle), then the actor placed again with them
+    # the arms as they are held: each turned from the T-pose to point at its hand sensor (the
+    # sensor sits a few centimetres off the arm's line, on the back of the hand: the turn is
+    # corrected by that angle), then the actor placed again with them. Hanging (an N-pose), always;
+    # held out (a T-pose) where they are off level by more than T_TURN_MIN_DEG and the shoulders'
+    # height is the character's (not lifted: a lift and a droop read the same from the hold)
+    measured = {}
+    for side in ("left", "right"):
+        ua = roles[f"{side}_upper_arm"]
+        to_s = cal_pos[sites.index(f"{side}_hand")] - c - P_act[ua]
+        away = PLACES["hand"][places[f"{side}_hand"]][1] if f"{side}_hand" in places else \
+            SITE_DISTANCE[f"{side}_hand"][1]
+        measured[side] = (np.arctan2(-to_s[1], abs(to_s[0])) + np.arctan2(away * scale, np.linalg.norm(to_s)),
+                          np.arctan2(to_s[2], np.hypot(to_s[0], to_s[1])))
+    t_turn = (pose == "T" and not lift_used
+              and max(abs(x) for v in measured.values() for x in v) > np.radians(T_TURN_MIN_DEG))
+    if pose == "N" or t_turn:
         grot_T0, gpos_T0 = tpose_m(character)
         for side, sgn in (("left", 1.0), ("right", -1.0)):
-            ua = roles[f"{side}_upper_arm"]
-            k = sites.index(f"{side}_hand")
-            to_s = cal_pos[k] - c - P_act[ua]
-            down = np.arctan2(-to_s[1], abs(to_s[0]))
-            away = PLACES["hand"][places[f"{side}_hand"]][1] if f"{side}_hand" in places else \
-                SITE_DISTANCE[f"{side}_hand"][1]
-            down += np.arctan2(away * scale, np.linalg.norm(to_s))
-            fwd = np.arctan2(to_s[2], np.hypot(to_s[0], to_s[1]))
+            down, fwd = measured[side]
             q = Q.mul(Q.from_axis_angle(np.array([-1.0, 0.0, 0.0]), fwd),
                       Q.from_axis_angle(np.array([0.0, 0.0, 1.0]), -sgn * down))
             turns[side] = q
-            notes.append(f"{side} arm hangs {np.degrees(down):.1f} deg below horizontal, "
-                         f"{np.degrees(fwd):+.1f} deg forward")
+            notes.append(f"{side} arm {'hangs' if pose == 'N' else 'held'} {np.degrees(down):.1f} deg below "
+                         f"horizontal, {np.degrees(fwd):+.1f} deg forward")
         grot_T, gpos_T = arms_turned(character, grot_T0, gpos_T0, turns)
         A = chain_matrix(gpos_T, character.skeleton.parents, chain)
         axes = np.array([_site_axis(character, sites[k], grot_T, gpos_T) for k in use])
@@ -812,6 +817,7 @@ def _choose_places(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c
 
 
 N_POSE_DOWN_DEG = 80.0   # the first guess of how far below horizontal an N-pose's arms hang
+T_TURN_MIN_DEG = 4.0     # a T-pose's arms held further than this off level (down, up or forward) are turned so
 
 
 def arms_turned(character, grot: np.ndarray, gpos: np.ndarray, turns: dict):

@@ -126,6 +126,7 @@ class Setup:
     hold_distance_m: float | None = None
     marker: bool = True
     frozen: dict = field(default_factory=dict)   # site -> (start_s, end_s or None): its bird repeats one record
+    arms_down_deg: float = 0.0                   # a T-pose's arms held this far below horizontal (people droop them)
 
     def place(self, site: str) -> str:
         return self.straps.get(site, self.straps.get(strap_kind(site), DEFAULT_STRAPS[strap_kind(site)]))
@@ -141,6 +142,9 @@ class Setup:
                 raise UsageError(f"--strap {k}={v}: unknown (expected {opts}, or a sensor site for one side)")
         if self.pose not in POSES:
             raise UsageError(f"--pose {self.pose!r}: expected T or N")
+        if not (-30.0 <= self.arms_down_deg <= 30.0) or (self.arms_down_deg and self.pose != "T"):
+            raise UsageError(f"--arms-down {self.arms_down_deg:g}: a T-pose's arms within 30 deg of horizontal "
+                             "(--pose T)")
         for k in self.loose:
             if k not in SITES:
                 raise UsageError(f"--loose {k}: expected a sensor site ({', '.join(SITES)})")
@@ -154,7 +158,7 @@ class Setup:
     def as_dict(self) -> dict:
         return {"plug": list(self.plug), "straps": {s: self.place(s) for s in SITES}, "pose": self.pose,
                 "loose_deg_per_min": dict(self.loose), "hold_distance_m": self.hold_distance_m,
-                "marker": self.marker,
+                "marker": self.marker, "arms_down_deg": self.arms_down_deg,
                 **({"frozen_s": {k: list(v) for k, v in self.frozen.items()}} if self.frozen else {})}
 
 
@@ -325,9 +329,10 @@ def _character(motion: Motion, source: str):
 # ---------------------------------------------------------------- the actor
 
 def build_truth(motion: Motion, character, rate_hz: float, calibration_s: float, blend_s: float,
-                pose: str = "T", rng=None):
+                pose: str = "T", rng=None, arms_down_deg: float = 0.0):
     """Hold + blend + clip as one Motion at rate_hz. pose: the hold's pose, "T" (the
-    character's T-pose) or "N" (arms hanging at the sides, palms in: the T-pose's arms turned
+    character's T-pose, its arms arms_down_deg below horizontal) or "N" (arms hanging at the
+    sides, palms in: the T-pose's arms turned
     down about the forward axis by N_POSE_DEG, elbows relaxed by up to N_POSE_ELBOW_DEG; rng
     draws those angles).
 
@@ -341,6 +346,8 @@ def build_truth(motion: Motion, character, rate_hz: float, calibration_s: float,
     tp_local = np.asarray(character.tpose, dtype=float)
     if pose == "N":
         tp_local = n_pose(character, tp_local, rng if rng is not None else np.random.default_rng(0))
+    elif arms_down_deg:
+        tp_local = n_pose(character, tp_local, None, down_deg=arms_down_deg)
     tp_g, _ = fk(skel, tp_local[None], skel.offsets[None])
     tp_g = tp_g[0]
 
@@ -385,10 +392,11 @@ def build_truth(motion: Motion, character, rate_hz: float, calibration_s: float,
     return Motion(skel, rot, tr, 1.0 / rate_hz), H, B
 
 
-def n_pose(character, tp_local: np.ndarray, rng) -> np.ndarray:
+def n_pose(character, tp_local: np.ndarray, rng, down_deg: float | None = None) -> np.ndarray:
     """The character's local rotations (J, 4) in an N-pose: each arm turned down from its T-pose
     about the forward axis (+Z) by an angle drawn from N_POSE_DEG (palms turn in with it), the
-    elbow bent forward by up to N_POSE_ELBOW_DEG."""
+    elbow bent forward by up to N_POSE_ELBOW_DEG; down_deg: both arms turned down by that angle,
+    the elbows straight (a T-pose held with the arms drooping)."""
     skel = character.skeleton
     r = character.roles
     out = np.array(tp_local, dtype=float)
@@ -396,13 +404,13 @@ def n_pose(character, tp_local: np.ndarray, rng) -> np.ndarray:
     g = g[0]
     for side, sgn in (("left", 1.0), ("right", -1.0)):
         ua, fa = r[f"{side}_upper_arm"], r[f"{side}_forearm"]
-        down = np.radians(rng.normal(*N_POSE_DEG))
+        down = np.radians(rng.normal(*N_POSE_DEG) if down_deg is None else down_deg)
         q = Q.from_axis_angle(np.array([0.0, 0.0, 1.0]), -sgn * down)
         par = skel.parents[ua]
         g_ua = Q.mul(q, g[ua])
         out[ua] = Q.mul(Q.conj(g[par]), g_ua) if par >= 0 else g_ua
         # the elbow: the forearm turns forward about the (turned) hinge, the lateral axis of the T-pose
-        bend = np.radians(rng.uniform(*N_POSE_ELBOW_DEG))
+        bend = np.radians(rng.uniform(*N_POSE_ELBOW_DEG)) if down_deg is None else 0.0
         hinge = Q.rotate(q, np.array([0.0, sgn * 1.0, 0.0]))     # T-pose: +Y x arm = forward bend
         g2, _ = fk(skel, out[None], skel.offsets[None])
         g_fa = Q.mul(Q.from_axis_angle(hinge, bend), g2[0][fa])
@@ -697,7 +705,8 @@ def simulate(motion: Motion, noise: str = "realistic", seed: int = 0, rate_hz: f
     ch = _character(motion, source) if character is None else character
     if any(r not in ch.roles for r in SITE_ROLES.values()):
         raise CharacterError(f"{source}: the character lacks a joint for a sensor site")
-    truth, H, B = build_truth(motion, ch, float(rate_hz), calibration_s, blend_s, pose=setup.pose, rng=rng_setup)
+    truth, H, B = build_truth(motion, ch, float(rate_hz), calibration_s, blend_s, pose=setup.pose, rng=rng_setup,
+                              arms_down_deg=setup.arms_down_deg)
     step("pose", 1)
     skel = truth.skeleton
     grot, gpos = fk(skel, truth.rotations, truth.translations)
