@@ -126,13 +126,17 @@ def test_blend_with_site_trusts_near_measurements_and_the_site_far_away():
     assert far[0] == pytest.approx(0.0) and far[2] < 0
 
 
-def test_place_actor_recovers_a_smaller_actor():
+def _default_chains():
+    """The embedded default, its T-pose (metres), chains and chain matrix."""
     ch = default_character()
-    roles = ch.roles
-    g, p = ch.tpose_fk()
+    _, p = ch.tpose_fk()
     p = p * ch.skeleton.units_m
-    chain = C.chain_of_joints(ch.skeleton, roles)
-    A = C.chain_matrix(p, ch.skeleton.parents, chain)
+    chain = C.chain_of_joints(ch.skeleton, ch.roles)
+    return ch, ch.roles, p, chain, C.chain_matrix(p, ch.skeleton.parents, chain)
+
+
+def test_place_actor_recovers_a_smaller_actor():
+    ch, roles, p, chain, A = _default_chains()
     r_true = np.array([0.9, 0.85, 0.95])
     P = np.einsum("k,kjd->jd", r_true, A)
     sites = list(SITES)
@@ -173,12 +177,7 @@ def test_place_actor_measures_the_shoulders_height_from_the_hands():
     the hands (palms down): fitted with the lift free, the hands' distances
     off the arms' line say it (pulled a little towards the character's by
     SHOULDER_LIFT_SIGMA); the placement and the ratios stay."""
-    ch = default_character()
-    roles = ch.roles
-    _, p = ch.tpose_fk()
-    p = p * ch.skeleton.units_m
-    chain = C.chain_of_joints(ch.skeleton, roles)
-    A = C.chain_matrix(p, ch.skeleton.parents, chain)
+    ch, roles, p, chain, A = _default_chains()
     lift = C.arm_lift_joints(ch.skeleton, roles)
     assert lift[roles["left_hand"]] and lift[roles["right_upper_arm"]]
     assert not lift[roles["chest"]] and not lift[roles["left_shoulder"]] and not lift[roles["head"]]
