@@ -357,3 +357,25 @@ def test_a_t_pose_with_drooping_arms_is_calibrated_as_held(clip, char, plugged_r
     assert mpjpe(level, sim) > mpjpe(res, sim) + 0.5
     with pytest.raises(UsageError):
         Setup(pose="N", arms_down_deg=5.0).check()
+
+
+def test_a_shank_strap_the_fit_leaves_in_doubt_is_told_by_its_turn_where_the_foot_stands(clip, char, tmp_path,
+                                                                                         monkeypatch):
+    """An outer-ankle strap rides on the shank: where the foot stands still, a sensor there turns
+    as the leg rolls over the foot (40-100 deg/s against 0-10 on the instep). A remainder of the
+    knee's fit a little over the strict bound (1.75 cm) is then read as the shank, and the take
+    solves nearer the truth; instep straps, whose fit leaves 3-5 cm, stay on the foot."""
+    from mocap7.solve import mounts as MT
+    p, sim = take_of(tmp_path, clip, "ankle", seed=6, straps={"foot": "ankle"})
+    res = solve(p, char)
+    m = res.report["mounts"]["left_foot"]
+    assert m["bone"] == "left_lower_leg" and m["rms_cm"] > 100 * MT.LOWER_RMS_M["leg"]
+    assert m["stance_spin_deg_s"] > MT.STANCE_SPIN_DEG_S
+    monkeypatch.setattr(MT, "STANCE_SPIN_DEG_S", 1e9)
+    fit_only = solve(p, char)
+    assert fit_only.report["mounts"]["left_foot"]["bone"] == "left_foot"
+    assert mpjpe(res, sim) < mpjpe(fit_only, sim) - 0.05
+    monkeypatch.undo()
+    for seed in (1, 2, 3):
+        p, _ = take_of(tmp_path, clip, f"instep{seed}", seed=seed)
+        assert all(v["bone"].endswith("_foot") for k, v in solve(p, char).report["mounts"].items() if "foot" in k)

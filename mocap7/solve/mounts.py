@@ -72,8 +72,11 @@ def fixed_distance_fit(pa, Ra, pb, Rb, a0, b0, L0, sd=PRIOR_SD, iters=40):
     return a, b, float(L), rms
 
 
-STANCE_MIN_S = 0.5          # (reported) the foot must stand this long for its sensor's spin to tell
-STANCE_SPIN_DEG_S = 18.0    # (reported) a sensor on the shank turns about this fast where its foot stands
+STANCE_MIN_S = 0.2          # the foot must stand this long in all for its sensor's spin to tell
+STANCE_SPIN_DEG_S = 18.0    # a sensor on the shank turns about this fast where its foot stands (on the foot: 0-7,
+                            # a dance's pivots 17 with the fit far off)
+SPIN_RMS_M = 0.024          # ... and then a looser fit says the shank: its remainder below this (a sensor on
+SPIN_TURN_MAX_DEG = 2.0     # the foot leaves 2.6-8.7 cm) and the knee seen within this of the hold's direction
 
 
 def _stance_spin(p_s: np.ndarray, q_s: np.ndarray, cal, k: int, start: int, rate_hz: float):
@@ -157,8 +160,13 @@ def which_bones(cal, wpos: np.ndarray, wquat: np.ndarray, character, actor_T: np
             reach = np.linalg.norm(pa + Ra @ e0 - (pb + Rb @ t0), axis=-1)
             bend = float(1.0 - np.percentile(reach, 5) / max(L_all, 1e-9))
             if limb == "leg":
-                lower = (bend >= BEND_MIN[limb] and rms_mid < LOWER_RMS_M[limb] and moved < MOVED_MAX_M[limb]
-                         and turn < TURN_MAX_DEG[limb])
+                # where the foot stands still (planted), a sensor on the foot is still too; one on the
+                # shank turns as the leg rolls over the foot
+                spin, stand_s = _stance_spin(wpos[:, k], wquat[:, k], cal, k, start, rate_hz)
+                fits = rms_mid < LOWER_RMS_M[limb] and turn < TURN_MAX_DEG[limb]
+                spins = (stand_s >= STANCE_MIN_S and spin >= STANCE_SPIN_DEG_S and rms_mid < SPIN_RMS_M
+                         and turn < SPIN_TURN_MAX_DEG)
+                lower = bend >= BEND_MIN[limb] and moved < MOVED_MAX_M[limb] and (fits or spins)
             else:
                 # the motion alone cannot tell a forearm from a hand held stiff (the distance to the
                 # shoulder holds either way: on the shipped punch fixture it took a hand for a
@@ -168,9 +176,6 @@ def which_bones(cal, wpos: np.ndarray, wquat: np.ndarray, character, actor_T: np
             info = {"rms_cm": round(rms_mid * 100, 2), "bend": round(bend, 3), "moved_cm": round(moved * 100, 1),
                     "turn_deg": round(turn, 1)}
             if limb == "leg":
-                # where the foot stands still (planted), a sensor on the foot is still too; one on the
-                # shank turns as the leg rolls over the foot
-                spin, stand_s = _stance_spin(wpos[:, k], wquat[:, k], cal, k, start, rate_hz)
                 info.update(stance_spin_deg_s=round(spin, 1), stance_s=round(stand_s, 2))
             out[site] = dict(bone=f"{side}_{mid}" if lower else f"{side}_{end}", **info)
     return out
