@@ -351,6 +351,8 @@ def test_a_t_pose_with_drooping_arms_is_calibrated_as_held(clip, char, plugged_r
     notes = res.report["calibration"]["notes"]
     held = [n for n in notes if "arm held" in n]
     assert len(held) == 2 and all(" 7." in n or " 6." in n for n in held), held
+    assert set(res.report["calibration"]["actor"]["arms_held_deg"]) == {"left", "right"}
+    assert any("held off level" in n for n in check_take(p, char)["notes"])
     assert mpjpe(res, sim) <= plugged_right + 0.3
     monkeypatch.setattr(C, "T_TURN_MIN_DEG", 90.0)
     level = solve(p, char)

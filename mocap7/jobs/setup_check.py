@@ -96,6 +96,12 @@ def setup_check(streams, character=None, opts: SolveOptions | None = None) -> di
                               "ratios": cal["ratios"]}
         for w in rep.get("warnings", []):
             problems.append(w)
+        held = cal["actor"].get("arms_held_deg")
+        if held and cal.get("pose") == "T":
+            notes.append("the T-pose's arms were held off level (" + ", ".join(
+                f"{side} {v['down']:.0f} deg {'down' if v['down'] >= 0 else 'up'}, {v['forward']:+.0f} forward"
+                for side, v in held.items()) + "): solved as held; hold them level for a character that is not "
+                "the actor's own body (the hands' height gives its shoulders' height)")
         crep = rep.get("clean", {})
         if crep.get("saturated"):
             problems.append(f"{crep['saturated']} records past the transmitter's full scale (the actor left its "

@@ -711,6 +711,7 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True, pose:
                           np.arctan2(to_s[2], np.hypot(to_s[0], to_s[1])))
     t_turn = (pose == "T" and not lift_used
               and max(abs(x) for v in measured.values() for x in v) > np.radians(T_TURN_MIN_DEG))
+    held: dict = {}
     if pose == "N" or t_turn:
         grot_T0, gpos_T0 = tpose_m(character)
         for side, sgn in (("left", 1.0), ("right", -1.0)):
@@ -720,6 +721,7 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True, pose:
             turns[side] = q
             notes.append(f"{side} arm {'hangs' if pose == 'N' else 'held'} {np.degrees(down):.1f} deg below "
                          f"horizontal, {np.degrees(fwd):+.1f} deg forward")
+            held[side] = {"down": round(float(np.degrees(down)), 1), "forward": round(float(np.degrees(fwd)), 1)}
         grot_T, gpos_T = arms_turned(character, grot_T0, gpos_T0, turns)
         A = chain_matrix(gpos_T, character.skeleton.parents, chain)
         axes = np.array([_site_axis(character, sites[k], grot_T, gpos_T) for k in use])
@@ -763,6 +765,7 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True, pose:
              "leg_ratio_measured": float(r_fit[0]), "arm_ratio_measured": float(r_fit[1]),
              "spine_ratio_measured": float(r_fit[2]),
              "shoulder_lift_measured_m": float(lift_fit), "shoulder_lift_m": float(lift_used),
+             **({"arms_held_deg": held} if held else {}),
              "hand_sensor_span_m": float(np.linalg.norm(cal_pos[sites.index("left_hand")] - cal_pos[sites.index("right_hand")]))}
     ratios = {"leg": float(r_used[0]), "arm": float(r_used[1]), "spine": float(r_used[2])}
     cal_obj = Calibration(window=(a, b), R_wt=R_wt, t_wt=t_wt, mount_rot=mount_rot, mount_off=mount_off,
