@@ -96,7 +96,7 @@ def run_stages(take: str, out: str) -> dict:
     cal = calibrate(cs, template, w, pose=pose, own_body=own)
     wpos, wquat = cal.to_world(cs.pos, cs.quat)
     cal, wpos, wquat, _ = PL.strap_bones(cs, template, cal, wpos, wquat, True, pose, own)
-    actor = RT.actor_model(template, cal.ratios, cal.actor.get("shoulder_lift_m", 0.0))
+    actor = RT.actor_of(template, cal)
     t["calibrate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     actor, _ = PL.measured_actor(actor, cal, cs, wpos, wquat)

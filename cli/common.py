@@ -45,3 +45,29 @@ def domain_errors(fn):
         except MemoryError:
             fail("out of memory", 1)
     return wrapper
+
+
+def hold_options(prefix: str = ""):
+    """The options that say how a take was set up: --calibration, --calibration-pose, --sites
+    (their help prefixed, e.g. "--setup: " where they go with another option)."""
+    def h(text):
+        return prefix + text[0].lower() + text[1:] if prefix else text
+
+    opts = [
+        click.option("--calibration", default="auto", show_default=True, metavar="auto|marker|START-END",
+                     help=h("The calibration hold: auto-detected (a T-pose or an N-pose), the record marker, "
+                            "or seconds (e.g. 0-2).")),
+        click.option("--calibration-pose", "calibration_pose",
+                     type=click.Choice(["auto", "T", "N"], case_sensitive=False), default=None,
+                     help=h("The pose held for calibration: T (arms out), N (arms down) [default: auto, read off "
+                            "the hold].")),
+        click.option("--sites", "sites", default=None, metavar="SITE,SITE,...",
+                     help=h("The site of each bird in bird order, when the take cannot tell (default: read off "
+                            "the take).")),
+    ]
+
+    def apply(fn):
+        for o in reversed(opts):
+            fn = o(fn)
+        return fn
+    return apply

@@ -5,7 +5,7 @@ import json
 
 import click
 
-from .common import domain_errors, say
+from .common import domain_errors, hold_options, say
 
 
 @click.command("info")
@@ -20,12 +20,7 @@ from .common import domain_errors, say
                    "frozen or loose sensors, and what to fix (exit 6 when something needs fixing).")
 @click.option("--character", "character", default=None, metavar="CHAR",
               help="--setup: the character the take will be solved on (default: the embedded one).")
-@click.option("--calibration", default="auto", show_default=True, metavar="auto|marker|START-END",
-              help="--setup: where the calibration hold is.")
-@click.option("--calibration-pose", "calibration_pose", type=click.Choice(["auto", "T", "N"], case_sensitive=False),
-              default=None, help="--setup: the pose held for calibration [default: auto].")
-@click.option("--sites", "sites", default=None, metavar="SITE,SITE,...",
-              help="--setup: the site of each bird in bird order (default: read off the take).")
+@hold_options("--setup: ")
 @click.option("--plot", "plot", default=None, metavar="OUT.png",
               help="Also draw per-sensor position traces and a validity strip (.png, .svg, .pdf).")
 @domain_errors

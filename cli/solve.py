@@ -8,7 +8,7 @@ import sys
 
 import click
 
-from .common import STATE, domain_errors, say
+from .common import STATE, domain_errors, hold_options, say
 
 
 def _parse_smooth(v: str | None):
@@ -78,12 +78,7 @@ def _stage_bar():
               help="Character: a .bvh, .json, .glb/.gltf, or 'default' (the embedded 1.75 m human).")
 @click.option("--map", "maps", multiple=True, metavar="ROLE=JOINT", help="Map a role to a joint name (repeatable).")
 @click.option("--map-file", type=click.Path(dir_okay=False), default=None, help="JSON file of role -> joint name.")
-@click.option("--calibration", default="auto", show_default=True, metavar="auto|marker|START-END",
-              help="The calibration hold: auto-detected (a T-pose or an N-pose), the record marker, or seconds (e.g. 0-2).")
-@click.option("--calibration-pose", "calibration_pose", type=click.Choice(["auto", "T", "N"], case_sensitive=False),
-              default=None, help="The pose held for calibration: T (arms out), N (arms down) [default: auto, read off the hold].")
-@click.option("--sites", "sites", default=None, metavar="SITE,SITE,...",
-              help="The site of each bird in bird order, when the take cannot tell (default: read off the take).")
+@hold_options()
 @click.option("--from", "from_s", type=click.FloatRange(min=0), default=None, help="Cut: first second written.")
 @click.option("--to", "to_s", type=click.FloatRange(min=0), default=None, help="Cut: last second written.")
 @click.option("--fps", type=click.FloatRange(min=0, min_open=True), default=None, help="Resample the output to N frames/s.")

@@ -509,7 +509,8 @@ def place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c0, 
 
     centre = cal_pos.mean(axis=0)
     i_lift = 6 + int(fit_yaw)
-    lifted = None if lift is None else np.asarray(lift, dtype=bool)[bones]
+    lift = None if lift is None else np.asarray(lift, dtype=bool)
+    lifted = None if lift is None else lift[bones]
 
     def residual(x):
         c, r = x[:3], x[3:6]
@@ -518,8 +519,7 @@ def place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c0, 
             cy, sy = np.cos(-x[6]), np.sin(-x[6])
             d = cal_pos - centre
             pos = centre + np.stack([cy * d[:, 0] + sy * d[:, 2], d[:, 1], -sy * d[:, 0] + cy * d[:, 2]], -1)
-        P = np.einsum("k,kjd->jd", r, A)
-        v = pos - c - P[bones]
+        v = pos - c - np.einsum("k,kjd->jd", r, A)[bones]
         if lifted is not None:
             v[lifted, 1] -= x[i_lift]
         along = np.sum(v * axes, axis=-1)
@@ -529,7 +529,7 @@ def place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c0, 
         res.append((r - r0) / ((RATIO_PRIOR_SIGMA * r0) if fit_ratios else 1e-6))
         if fit_yaw:
             res.append(np.array([x[6] / YAW_PRIOR_RAD]))
-        if lifted is not None:
+        if lift is not None:
             res.append(np.array([x[i_lift] / SHOULDER_LIFT_SIGMA]))
         return np.concatenate(res)
 
@@ -545,7 +545,7 @@ def place_actor(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c0, 
     n_site = 2 * len(sites)
     P = np.einsum("k,kjd->jd", r, A)
     if lift is not None:
-        P[np.asarray(lift, dtype=bool), 1] += x[i_lift]
+        P[lift, 1] += x[i_lift]
     out = (c, r, P, float(np.sqrt(np.mean(res[:n_site] ** 2))), A)
     out = out + (float(x[6]),) if fit_yaw else out
     return out + (float(x[i_lift]),) if lift is not None else out
@@ -636,11 +636,15 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True, pose:
                                 character.skeleton.parents, chain, scale, c, r0, lower)
     dist = [place_distance(site_kind(sites[k]), places[sites[k]], axes[i]) for i, k in enumerate(use)]
     notes.append("strap sites: " + ", ".join(f"{x} {places[x]}" for x in (sites[k] for k in use)))
+
+    def place(gpos, c0, **kw):
+        """place_actor of the strap sites in use, their distances, as the hold and axes are now."""
+        return place_actor(cal_pos[use], [bones[k] for k in use], [sites[k] for k in use], axes, gpos,
+                           character.skeleton.parents, chain, scale, c0, distances=dist, **kw)
+
     # the heading: the hand line's, refined by all the strap sites (an asymmetric hand
     # strap turns the hand line by a degree or two); the world turns with it
-    *_, yaw = place_actor(cal_pos[use], [bones[k] for k in use], [sites[k] for k in use], axes,
-                            gpos_T, character.skeleton.parents, chain, scale, c, r0=r0, fit_yaw=True,
-                            distances=dist)
+    *_, yaw = place(gpos_T, c, r0=r0, fit_yaw=True)
     q_yaw = Q.from_axis_angle(np.array([0.0, 1.0, 0.0]), -yaw)
     centre = cal_pos[use].mean(axis=0)
     R_wt = Q.mul(q_yaw, R_wt)
@@ -649,8 +653,7 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True, pose:
     # the rotation about the centroid also shifts the origin: fold it into the translation below
     shift = centre - Q.rotate(q_yaw, centre)
     notes.append(f"heading refined by {np.degrees(yaw):+.2f} deg from the hand line")
-    c, r_fit, _, rms, A = place_actor(cal_pos[use], [bones[k] for k in use], [sites[k] for k in use], axes,
-                                        gpos_T, character.skeleton.parents, chain, scale, c, r0=r0, distances=dist)
+    c, r_fit, _, rms, A = place(gpos_T, c, r0=r0)
     # the shoulders' height on the trunk, where the body is not the character's own: the hand sensors
     # say it where the arms are held out level (a T-pose; hanging, in an N-pose, their height is the
     # arms' turn, measured below). Rigs place them 0.74-0.79 of the hips-to-head height: onto the
@@ -658,10 +661,7 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True, pose:
     # MPSAE onto it 5.49 -> 4.92 deg); on the actor's own rig within 0.4 cm (1.0 at 3 m)
     lift, lift_fit = arm_lift_joints(character.skeleton, roles), 0.0
     if pose == "T" and rms <= FIT_TRUST_SIGMA and not (own_body and np.all(np.abs(r_fit - 1.0) < RATIO_SNAP)):
-        c, r_fit, _, rms, A, lift_fit = place_actor(cal_pos[use], [bones[k] for k in use],
-                                                    [sites[k] for k in use], axes, gpos_T,
-                                                    character.skeleton.parents, chain, scale, c, r0=r0,
-                                                    distances=dist, lift=lift)
+        c, r_fit, _, rms, A, lift_fit = place(gpos_T, c, r0=r0, lift=lift)
     # -- retarget (issue 14): a person's body whose three ratios are all within RATIO_SNAP of 1 is
     # taken as the actor's own (as before: the sensors far from the transmitter or in a harsh field
     # measure up to 10 % off); otherwise within what the sensors can tell at the hold's range
@@ -684,6 +684,7 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True, pose:
         lift_used = 0.0
         notes.append(f"the calibration pose fits the actor poorly (strap-site residual rms {rms:.2f} sigma, "
                      f"more than {FIT_TRUST_SIGMA:g}): the character's own proportions are used")
+
     def scaled(A, r):
         P = _scaled_tpose(A, r)
         if lift_used:
@@ -692,9 +693,7 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True, pose:
 
     if np.any(r_used != r_fit) or lift_used != lift_fit:
         # re-place with the snapped ratios (and the shoulders' height) held fixed
-        c, _, _, rms, _ = place_actor(cal_pos[use], [bones[k] for k in use], [sites[k] for k in use], axes,
-                                        scaled(A, r_used), character.skeleton.parents, chain, scale, c,
-                                        fit_ratios=False, distances=dist)
+        c, _, _, rms, _ = place(scaled(A, r_used), c, fit_ratios=False)
     P_act = scaled(A, r_used)
     # the arms as they are held: each turned from the T-pose to point at its hand sensor (the
     # sensor sits a few centimetres off the arm's line, on the back of the hand: the turn is
@@ -725,10 +724,8 @@ def calibrate(cs: SensorStreams, character, window, chest_ok: bool = True, pose:
         grot_T, gpos_T = arms_turned(character, grot_T0, gpos_T0, turns)
         A = chain_matrix(gpos_T, character.skeleton.parents, chain)
         axes = np.array([_site_axis(character, sites[k], grot_T, gpos_T) for k in use])
-        c, _, _, rms, _ = place_actor(cal_pos[use], [bones[k] for k in use], [sites[k] for k in use], axes,
-                                      _scaled_tpose(A, r_used), character.skeleton.parents, chain, scale, c,
-                                      fit_ratios=False, distances=dist)
-        P_act = _scaled_tpose(A, r_used)
+        c, _, _, rms, _ = place(scaled(A, r_used), c, fit_ratios=False)
+        P_act = scaled(A, r_used)
     notes.append(f"actor fitted among the sensors (strap-site residual rms {rms:.2f} sigma); "
                  f"ratios leg/arm/spine measured {r_fit[0]:.3f}/{r_fit[1]:.3f}/{r_fit[2]:.3f}, "
                  f"used {r_used[0]:.3f}/{r_used[1]:.3f}/{r_used[2]:.3f}"

@@ -160,7 +160,7 @@ def calibrate_buffer(streams: SensorStreams, template, opts: SolveOptions, near:
     wpos, wquat = cal.to_world(cs.pos, cs.quat)
     cal.actor["pose"] = pose
     # then as the batch solve goes on: the shoulders from the take so far (pipeline.measured_actor)
-    actor = RT.actor_model(template, cal.ratios, cal.actor.get("shoulder_lift_m", 0.0))
+    actor = RT.actor_of(template, cal)
     if chest_ok and (actor is not template or not own_body):
         actor = measured_actor(actor, cal, cs, wpos, wquat)[0]
     return cal, window, cs.frames, chest_ok, actor

@@ -314,7 +314,7 @@ def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None =
             cal = calibrate(cs, template, window, chest_ok, pose, own_body=own)
             wpos, wquat = cal.to_world(cs.pos, cs.quat)
         cal, wpos, wquat, bones = strap_bones(cs, template, cal, wpos, wquat, chest_ok, pose, own, opts.lower_bones)
-        actor = RT.actor_model(template, cal.ratios, cal.actor.get("shoulder_lift_m", 0.0))
+        actor = RT.actor_of(template, cal)
     report["sites"] = sm.as_dict()
     report["mounts"] = bones
     notices = report.setdefault("notices", [])

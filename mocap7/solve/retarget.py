@@ -277,6 +277,11 @@ def actor_model(template, ratios: dict, lift_m: float = 0.0):
     return out
 
 
+def actor_of(template, cal):
+    """The actor model a calibration measured (its chain ratios and shoulders' lift)."""
+    return actor_model(template, cal.ratios, cal.actor.get("shoulder_lift_m", 0.0))
+
+
 # ------------------------------------------------------------------ the shoulders, measured from the take
 
 SHOULDER_QUANTILE = 0.05      # the quantile of the frames' bounds taken as the shoulders' width
