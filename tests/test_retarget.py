@@ -225,6 +225,24 @@ def test_shoulders_are_a_persons_where_the_take_cannot_tell(punch):
     assert m["shoulder_cm"] < m["shoulder_model_cm"] - 1.0
 
 
+def test_a_bound_wider_than_a_persons_shoulders_says_a_persons(walk, monkeypatch):
+    """Bounds from arms that straighten in too few frames (a dash's pumping
+    arms) may come out between a person's shoulders (0.255 of the torso)
+    and the character's wider ones: they say no more than that the actor
+    is a person, so the shoulders are a person's, not the bound."""
+    _, _, streams = walk
+    ch = default_character()
+    free = _solve(streams, ch).report["actor_model"]
+    model = free["shoulder_model_cm"] / 100
+    # every frame bounds the shoulders 1 cm inside the default's: within SHOULDER_CONFIRM_M, wider than a person's
+    monkeypatch.setattr(RT, "shoulder_bounds", lambda w, w_T, s_m: np.full(len(w), model - 0.01))
+    monkeypatch.setattr(RT, "DISTORTION_CM_PER_M2", 0.0)
+    m = _solve(streams, ch).report["actor_model"]
+    assert m["shoulder_bound_cm"] == pytest.approx(free["shoulder_model_cm"] - 1.0, abs=0.01)
+    assert m["shoulder_person_cm"] < m["shoulder_bound_cm"] - 0.5
+    assert m["shoulder_cm"] == pytest.approx(m["shoulder_person_cm"])
+
+
 def test_the_hold_raises_shoulders_lower_than_the_actors(walk, monkeypatch):
     """Onto the actor's rig with the shoulders 3 cm lower on the trunk (and
     legs 0.8x, so it is not the actor's body): the hold's hands read the

@@ -105,3 +105,28 @@ def test_pin_contacts_at_once_is_the_contact_by_contact_pin(seed):
         assert np.allclose(w, w_ref, atol=1e-12, rtol=0)
         assert np.allclose(got, ref, atol=1e-9, rtol=0)
     assert not TG.pin_contacts(p, np.zeros(len(p), bool), rate)[1].any()
+
+
+def test_a_heel_raised_on_the_ball_of_the_foot_is_not_lifted_by_its_toes_tip():
+    """The embedded default's toes end 20 cm ahead of its ankle. A foot
+    pitched 25 deg toe-down with the ball of the foot on the floor (a
+    push-off, a tiptoe) stands where the actor's does: the IK's floor holds
+    the heel and the ball, not the toes' tip, so the ankle stays; a tip held
+    rigid with the foot would go 5 cm through the floor and lift the ankle
+    (and bend the knee) by as much."""
+    from mocap7 import quat as Q
+    from mocap7.character.model import default_character
+    from mocap7.solve.rig import tpose_m
+    ch = default_character()
+    grot_T, gpos_T = tpose_m(ch)
+    j = ch.roles["left_foot"]
+    g = Q.mul(Q.from_axis_angle(np.array([1.0, 0.0, 0.0]), np.radians(25.0)), grot_T[j])[None]
+    ik_pts = TG.foot_points(ch, "left", gpos_T, grot_T, toes_tip=False)
+    rigid = TG.foot_points(ch, "left", gpos_T, grot_T)
+    D = Q.mul(g, Q.conj(grot_T[j]))[0]
+    ankle = np.array([[0.0, -min(Q.rotate(D, p)[1] for p in ik_pts), 0.0]])   # the ball on the floor
+    out, lifted = TG._keep_above_floor(g, ankle, ik_pts, grot_T[j], tolerance=0.0)
+    np.testing.assert_allclose(out, ankle, atol=1e-9)
+    assert lifted == 0.0
+    out_rigid, lifted_rigid = TG._keep_above_floor(g, ankle, rigid, grot_T[j], tolerance=0.0)
+    assert lifted_rigid == 1.0 and out_rigid[0, 1] - ankle[0, 1] > 0.04

@@ -327,7 +327,9 @@ def measure_shoulders(actor, cal, wpos, wquat, rate_hz: float, hold_tx=None):
     never straighten away from the side (a wave, a guard: too few bounding
     frames, or a bound more than SHOULDER_CONFIRM_M wider than the model's)
     measures nothing: the shoulders are a person's (HUMAN's mean of the
-    torso) where the model's are wider. Left as they are: a body whose three chains
+    torso) where the model's are wider, and so is a bound wider than a person's
+    (measured: the captures onto the default, the shoulders 1.01 -> 0.89 cm
+    off the actor's on the mean). Left as they are: a body whose three chains
     measured one ratio (the character's proportions are the actor's). hold_tx: the sensors in the hold in the
     transmitter's frame ((S, 3) metres). Returns (actor, report)."""
     sites = list(cal.sites)
@@ -369,11 +371,14 @@ def measure_shoulders(actor, cal, wpos, wquat, rate_hz: float, hold_tx=None):
         r_hold = float(np.mean(np.linalg.norm(hold_tx, axis=-1))) if hold_tx is not None else 0.0
         bound = float(np.quantile(pooled, SHOULDER_QUANTILE)) + DISTORTION_CM_PER_M2 * 0.01 * r_hold ** 2
         rep["shoulder_bound_cm"] = round(bound * 100, 2)
-    if not bound < x_m + SHOULDER_CONFIRM_M:
-        # nothing measured (the arms never straighten away from the side, or too seldom to say): a
-        # person's (HUMAN), where the model's are wider (the actor is a person, whatever the character)
-        T = float(np.linalg.norm(gpos_T[r["head"]] - gpos_T[r["hips"]]))
-        bound = HUMAN["shoulder_width"][0] * T
+    T = float(np.linalg.norm(gpos_T[r["head"]] - gpos_T[r["hips"]]))
+    person = HUMAN["shoulder_width"][0] * T
+    if not bound < min(x_m + SHOULDER_CONFIRM_M, person):
+        # nothing measured (the arms never straighten away from the side, or too seldom to say), or
+        # a bound wider than a person's (it says no more than that the actor is one: the arms
+        # straightened in too few frames, a dash's pumping arms): a person's (HUMAN), where the
+        # model's are wider (the actor is a person, whatever the character)
+        bound = person
         rep["shoulder_person_cm"] = round(bound * 100, 2)
     x = max(min(x_m, bound), 0.5 * x_m)
     rep["shoulder_cm"] = round(x * 100, 2)

@@ -92,7 +92,7 @@ def sensor_targets(character, cal, wpos, wquat, rate_hz, opts, chest_ok, irep, t
             if contacts_out is not None:
                 contacts_out[side] = contact
         tg[f"p_{side}_ankle"] = p_ankle
-        tg[f"pts_{side}_foot"] = tuple(foot_points(character, side, gpos_T, grot_T))   # (not sliced per block)
+        tg[f"pts_{side}_foot"] = tuple(foot_points(character, side, gpos_T, grot_T, toes_tip=False))   # (not per block)
         for limb in ("arm", "leg"):
             tg[f"hinge_{side}_{limb}"] = tuple(limb_axes(character, side, limb, gpos_T)[2])   # (the same)
     return tg
@@ -171,15 +171,20 @@ def _flat_where_planted(D: np.ndarray, w: np.ndarray | None) -> np.ndarray:
     return Q.slerp(D, flat, np.clip(w, 0.0, 1.0))
 
 
-def foot_points(character, side, gpos_T, grot_T, soles: bool = False) -> np.ndarray:
+def foot_points(character, side, gpos_T, grot_T, soles: bool = False, toes_tip: bool = True) -> np.ndarray:
     """The foot's lowest points relative to the ankle in the T-pose (P, 3):
     the heel below the ankle at floor level, the sole's corners of a glTF
-    model, the toes joint and its end; with soles, the sole under those too
-    (the ball of the foot: a rig's toes joint sits above the floor by the
-    sole's thickness, so a foot that pitches over it sinks by that much).
-    The IK on the actor uses them without (measured: with, the simulated
-    takes' knees 1.98 -> 2.15 cm, their clips' feet go below the hold's
-    floor), the retarget with."""
+    model, the toes joint and (toes_tip) its end; with soles, the sole under
+    those too (the ball of the foot: a rig's toes joint sits above the floor
+    by the sole's thickness, so a foot that pitches over it sinks by that
+    much). The IK on the actor uses them without soles (measured: with, the
+    simulated takes' knees 1.98 -> 2.15 cm, their clips' feet go below the
+    hold's floor) and without the toes' tip: a person's toes bend at the
+    ball of the foot, so the floor holds the heel and the ball; a toes' end
+    held rigid with the foot (the embedded default's reaches 20 cm ahead of
+    its ankle) lifts the ankle and bends the knee wherever the heel rises
+    (measured: the retarget table onto the default 4.93 -> 4.74 deg, the
+    same-rig takes within 0.01). The retarget uses them all."""
     r = character.roles
     sk = character.skeleton
     foot = r[f"{side}_foot"]
@@ -190,7 +195,7 @@ def foot_points(character, side, gpos_T, grot_T, soles: bool = False) -> np.ndar
     toe = r.get(f"{side}_toes")
     if toe is not None:
         ends = [gpos_T[toe] - gpos_T[foot]]
-        if toe in sk.end_sites:
+        if toes_tip and toe in sk.end_sites:
             ends.append(ends[0] + Q.rotate(grot_T[toe], sk.end_sites[toe] * sk.units_m))
         for q in ends:
             pts.append(q)
