@@ -268,6 +268,37 @@ def test_the_hold_raises_shoulders_lower_than_the_actors(walk, monkeypatch):
     assert own["shoulder_lift_m"] == 0.0
 
 
+def test_feet_sunk_below_the_holds_floor_raise_the_body_never_lower_it():
+    """The actor's own rig: a standing take whose body reads 1 cm lower
+    after the hold (the field's distortion at another place of the room)
+    rises back onto the hold's floor, no joint turned; one that reads 1 cm
+    higher stays where it is (feet may rise, a heel may lift)."""
+    ch = default_character()
+    F, rate = 300, 100.0
+    m = ch.tpose_motion(F)
+    mover = RT._mover(ch.skeleton, ch.roles["hips"])
+    planted = {s: np.ones(F, dtype=bool) for s in RT.SIDES}
+    opts = SolveOptions()
+    for dy, rise in ((-0.01, 0.01), (0.01, 0.0)):
+        rot, trans = m.rotations.copy(), m.translations.copy()
+        trans[100:, mover, 1] += dy / ch.skeleton.units_m
+        before, sunk = rot.copy(), trans[:, mover, 1].copy()
+        _, out, rep = RT.retarget(ch, ch, rot, trans, planted, rate, opts, hold=(0, 50))
+        np.testing.assert_array_equal(rot, before)
+        y = (out[:, mover, 1] - m.translations[:, mover, 1]) * ch.skeleton.units_m
+        np.testing.assert_allclose(y[:40], 0.0, atol=1e-4)          # (the rise eases in over 0.25 s)
+        np.testing.assert_allclose(y[200:], dy + rise, atol=1e-4)
+        lift = out[:, mover, 1] - sunk
+        assert np.all(lift >= -1e-12) and np.all(np.diff(lift) >= -1e-12)     # up only, a smooth step
+        assert (rep["hold_floor_rise_cm_mean"] > 0.5) if dy < 0 else not np.any(lift)
+    # without a hold (live), nothing moves
+    rot, trans = m.rotations.copy(), m.translations.copy()
+    trans[100:, mover, 1] -= 0.01 / ch.skeleton.units_m
+    keep = trans.copy()
+    RT.retarget(ch, ch, rot, trans, planted, rate, opts)
+    np.testing.assert_array_equal(trans, keep)
+
+
 def test_the_root_follows_planted_feet_across_only():
     """Where a foot is planted the root moves by its ankle's offset from its
     pin (both feet: their mean by weight), between contacts along a line, not
@@ -352,13 +383,26 @@ def _solve(streams, ch, mode="pose"):
     return solve_streams(streams, ch, SolveOptions(retarget=mode, workers=1))
 
 
-def test_the_actors_own_rig_is_not_retargeted(walk):
-    """Same rig: the stage does nothing (the outputs are the IK's, as
-    before the retarget existed)."""
+def test_the_actors_own_rig_is_not_retargeted(walk, monkeypatch):
+    """Same rig: the stage turns no joint (the rotations are the IK's, as
+    before the retarget existed); it only raises the body by millimetres
+    where planted feet sink below the hold's floor, and the feet stand
+    nearer their hold's height, never lower."""
     truth, actor, streams = walk
     res = _solve(streams, actor)
-    assert res.report["retarget"] == {"mode": "pose", "root_scale": 1.0}
+    assert set(res.report["retarget"]) == {"mode", "root_scale", "hold_floor_rise_cm_mean"}
+    assert res.report["retarget"]["root_scale"] == 1.0
+    assert 0.0 < res.report["retarget"]["hold_floor_rise_cm_mean"] < 1.0
     assert res.report["calibration"]["ratios"] == {"leg": 1.0, "arm": 1.0, "spine": 1.0}
+    monkeypatch.setattr(RT, "hold_floor", lambda *a, **k: None)
+    ik = _solve(streams, actor)
+    np.testing.assert_array_equal(res.motion.rotations, ik.motion.rotations)
+    mover = RT._mover(actor.skeleton, actor.roles["hips"])
+    d = (res.motion.translations - ik.motion.translations) * actor.skeleton.units_m
+    assert np.all(d[:, mover, 1] >= 0.0) and d[:, mover, 1].max() < 0.02
+    np.testing.assert_array_equal(np.delete(d, mover, axis=1), 0.0)
+    below = [evaluate_retarget(r.motion, truth, actor.roles)["feet_below_floor_cm"] for r in (res, ik)]
+    assert below[0] < below[1]
 
 
 @pytest.mark.parametrize("parts", [{"thigh": 1.4, "shank": 0.8}, {"legs": 1.2, "spine": 0.9}, {"scale": 1.2}],

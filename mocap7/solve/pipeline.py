@@ -349,7 +349,7 @@ def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None =
                             f"{v['drift_deg']:.0f} deg away from flat over the take (tighten its strap)")
     # ---------------------------------------------------------------- retarget
     with _timed(report, "retarget"):
-        rot, trans, report["retarget"] = RT.retarget(actor, character, rot, trans, contacts, rate, opts)
+        rot, trans, report["retarget"] = RT.retarget(actor, character, rot, trans, contacts, rate, opts, hold=window)
     F = rot.shape[0]
     motion = Motion(character.skeleton, rot, trans, 1.0 / rate)
     # ---------------------------------------------------------------- cut / resample

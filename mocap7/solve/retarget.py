@@ -11,7 +11,8 @@ knee where its own would be. The span is the shoulders' width and both
 arms together; the take tells them apart (`measure_shoulders`: an arm
 reaches no further than straight).
 
-Then `retarget` puts that motion on the character:
+Then `retarget` puts that motion on the character (on the actor's own rig
+only hold_floor: the body raised where planted feet sink below the hold):
   1. rotations: the actor model is the character's skeleton with bones
      lengthened or shortened along themselves, so both share the T-pose's
      local rotations and every joint's rotation relative to its rig's
@@ -738,11 +739,13 @@ def _legs_to(character, rot, G, P, pins: dict, ws: dict, opts, rep: dict) -> Non
 LEG_BLOCK = 65536          # frames the legs' solve takes at a time
 
 
-def retarget(actor, character, rot, trans, planted: dict, rate_hz: float, opts):
+def retarget(actor, character, rot, trans, planted: dict, rate_hz: float, opts, hold=None):
     """The motion solved on `actor` (local rotations rot (F, J, 4) and
     translations trans (F, J, 3), actor units) put on `character` (see the
     module docstring). planted: {side: (F,) bool} the actor's foot contacts
-    (the foot lock's). rot and trans are reused (written in place).
+    (the foot lock's). hold: the calibration hold's frames (a0, a1), where
+    the feet show the floor (the actor's own rig: hold_floor). rot and
+    trans are reused (written in place).
     Returns (rot, trans) in the character's units and a report dict."""
     sk, ska = character.skeleton, actor.skeleton
     roles = character.roles
@@ -753,8 +756,11 @@ def retarget(actor, character, rot, trans, planted: dict, rate_hz: float, opts):
     if actor is character:
         # the actor's own body: the IK's solution is the character's (its feet kept above the floor
         # there within the noise of a planted sensor: measured, keeping them above it with no
-        # tolerance bends the same-rig knees, 1.98 -> 2.08 cm on the simulated takes)
+        # tolerance bends the same-rig knees, 1.98 -> 2.08 cm on the simulated takes), the body
+        # raised where planted feet sink below the hold's floor (no joint turned)
         rep["root_scale"] = 1.0
+        if hold is not None and opts.foot_lock and opts.floor:
+            hold_floor(character, rot, trans, planted, rate_hz, hold, rep)
         return rot, trans, rep
     # the actor's feet (rotation, ankle), and for `reach` its hands and head, before the
     # character's bones replace the actor's
@@ -848,6 +854,50 @@ def retarget(actor, character, rot, trans, planted: dict, rate_hz: float, opts):
     if reach:
         _reach(actor, character, rot, trans, fa, opts, rep)
     return rot, trans, rep
+
+
+HOLD_FLOOR_S = 0.25        # the body's rise over planted feet sunk below the hold's floor, smoothed over this
+
+
+def hold_floor(character, rot, trans, planted: dict, rate_hz: float, hold, rep: dict) -> None:
+    """The actor's own rig: where a planted foot's ankle or toes sink below
+    the height they stood at in the hold (its median over the hold's frames
+    `hold` (a0, a1): the floor as the feet showed it), the whole body rises
+    by as much, never down. Per frame the deeper of the planted feet (times
+    its contact weight, pin_contacts'), across the free frames between
+    contacts a straight line from one contact's to the next, smoothed by a
+    Gaussian of HOLD_FLOOR_S: no joint turns (the pose is the IK's), the
+    feet stand on the floor where the field's distortion at range reads
+    them lower. rot / trans: local rotations and translations (F, J, ...),
+    the root's translation written in place."""
+    sk, roles = character.skeleton, character.roles
+    um = sk.units_m
+    a0, a1 = (int(x) for x in hold)
+    F = rot.shape[0]
+    if not (0 <= a0 < a1 <= F) or any(planted.get(s) is None for s in SIDES):
+        return
+    points = {s: [roles[k] for k in (f"{s}_foot", f"{s}_toes") if k in roles] for s in SIDES}
+    fk = _fk_joints(sk, rot, trans, [j for s in SIDES for j in points[s]], um)
+    sink, W = np.zeros(F), np.zeros(F)
+    for s in SIDES:
+        ankle = fk[roles[f"{s}_foot"]][1]
+        _, w = pin_contacts(ankle, planted[s], rate_hz, drift_s=None)
+        depth = np.max([np.median(fk[j][1][a0:a1, 1]) - fk[j][1][:, 1] for j in points[s]], axis=0)
+        sink = np.maximum(sink, np.maximum(depth, 0.0) * w)
+        W += w
+    on = W > 0.5
+    if not np.any(on):
+        return
+    t = np.arange(F)
+    rise = gaussian_smooth(np.interp(t, t[on], sink[on]), HOLD_FLOOR_S * rate_hz)
+    mover = _mover(sk, roles["hips"])
+    up = np.zeros((F, 3))
+    up[:, 1] = rise
+    par = sk.parents[mover]
+    if par >= 0:
+        up = Q.inv_rotate(_fk_joints(sk, rot, trans, [par], um)[par][0], up)
+    trans[:, mover] += up / um
+    rep["hold_floor_rise_cm_mean"] = round(float(np.mean(rise)) * 100, 3)
 
 
 #: `reach`: the body parts a hand keeps its place to where it comes near them
