@@ -268,6 +268,29 @@ def test_the_hold_raises_shoulders_lower_than_the_actors(walk, monkeypatch):
     assert own["shoulder_lift_m"] == 0.0
 
 
+def test_contacts_hold_on_while_the_ankle_stays_where_it_stood():
+    """The foot lock's contact (frames 10-19) starts after the foot landed
+    and ends before it lifts: its pins hold on at both ends while the
+    actor's ankle stays within 1 cm of where it stood (frames 6-23), at
+    most n frames, and never across a frame that moved away and came back;
+    a run of two frames is no contact."""
+    F = 40
+    p = np.zeros((F, 3))
+    p[:3, 2] = [-0.30, -0.20, -0.10]                          # landing
+    p[3:6, 2] = -0.02
+    p[6:10, 2] = -0.004                                     # still, before the lock saw it
+    p[20:24, 2] = 0.006                                     # still, after it
+    p[24:, 2] = 0.05 + 0.05 * np.arange(F - 24)             # lifted away
+    p[27, 2] = 0.0                                          # (back at the spot once: not a contact)
+    planted = np.zeros(F, dtype=bool)
+    planted[10:20] = True
+    planted[30:32] = True
+    out = RT.hold_on(planted, p, 0.01, 8)
+    assert np.flatnonzero(out).tolist() == list(range(6, 24)) + [30, 31]
+    assert np.flatnonzero(RT.hold_on(planted, p, 0.01, 2)).tolist() == list(range(8, 22)) + [30, 31]
+    np.testing.assert_array_equal(RT.hold_on(planted, p, 0.01, 0), planted)
+
+
 def test_feet_sunk_below_the_holds_floor_raise_the_body_never_lower_it():
     """The actor's own rig: a standing take whose body reads 1 cm lower
     after the hold (the field's distortion at another place of the room)

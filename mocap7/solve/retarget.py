@@ -25,7 +25,8 @@ only hold_floor: the body raised where planted feet sink below the hold):
      world origin; the hips' height is the character's standing height plus
      k times the actor's departure from its own;
   3. only what contacts need: where the actor's foot was planted (the foot
-     lock's contacts), the character's ankle is pinned where its own pose
+     lock's contacts, held on sideways while the actor's ankle stays where
+     it stood: hold_on), the character's ankle is pinned where its own pose
      puts it over the contact (its mean, as the foot lock does) with its
      lowest sole point on the floor; the root follows the pins sideways and
      forwards (the legs keep their angles where the other proportions would
@@ -813,18 +814,25 @@ def retarget(actor, character, rot, trans, planted: dict, rate_hz: float, opts, 
     grot_Ta, gpos_Ta = tpose_m(actor)
     floor_a = character_floor(actor, gpos_Ta, grot_Ta)
     stand_a = {s: float(gpos_Ta[actor.roles[f"{s}_foot"], 1] - floor_a) for s in SIDES}
-    pins, ws = {}, {}
+    # pins: sideways and forwards over the contacts held on while the actor's ankle stays where it
+    # stood (hold_on: the foot lock's contacts start late and end early, and there a character of
+    # other proportions slides), up and down over the foot lock's own (wy)
+    pins, ws, wy = {}, {}, {}
     for s in SIDES:
-        pl = planted.get(s)
+        pl = planted.get(s) if opts.foot_lock else None
+        if pl is None:
+            pins[s], ws[s], wy[s] = P[legs[s][2]].copy(), np.zeros(F), np.zeros(F)
+            continue
+        held = hold_on(pl, feet_a[s][1], HOLD_ON_M, max(int(round(HOLD_ON_S * rate_hz)), 1))
         # (the whole contact's mean: a drift of the character's ankle over a contact is the proportions')
-        pins[s], ws[s] = (pin_contacts(P[legs[s][2]], pl, rate_hz, drift_s=None) if pl is not None and opts.foot_lock
-                          else (P[legs[s][2]].copy(), np.zeros(F)))
-    on = np.concatenate([feet_a[s][1][ws[s] > PLANTED_W, 1] - stand_a[s] for s in SIDES])
+        pins[s], ws[s] = pin_contacts(P[legs[s][2]], held, rate_hz, drift_s=None)
+        wy[s] = pin_contacts(P[legs[s][2]], pl, rate_hz, drift_s=None)[1] if np.any(held != pl) else ws[s]
+    on = np.concatenate([feet_a[s][1][wy[s] > PLANTED_W, 1] - stand_a[s] for s in SIDES])
     off = float(np.median(on)) if len(on) else 0.0
     rep["actor_floor_offset_cm"] = round(off * 100, 3)
     for s in SIDES:
         y_planted = stand_c[s] + k * (feet_a[s][1][:, 1] - stand_a[s] - off)
-        pins[s][:, 1] = P[legs[s][2]][:, 1] + ws[s] * (y_planted - P[legs[s][2]][:, 1])
+        pins[s][:, 1] = P[legs[s][2]][:, 1] + wy[s] * (y_planted - P[legs[s][2]][:, 1])
     # the root follows the planted feet: where the carried pose's ankle is off its pin (the character's
     # legs and hips turn the same angles over other lengths), the whole body moves, not the legs' angles
     shift = root_follow({s: pins[s] - P[legs[s][2]] for s in SIDES}, ws, rate_hz)
@@ -840,7 +848,7 @@ def retarget(actor, character, rot, trans, planted: dict, rate_hz: float, opts, 
     for s in SIDES:
         a, b, c = legs[s]
         L = float(np.linalg.norm(gpos_T[b] - gpos_T[a]) + np.linalg.norm(gpos_T[c] - gpos_T[b]))
-        drop = np.maximum(drop, root_drop(P[a], pins[s], ws[s], L, opts.leg_soft_reach_m))
+        drop = np.maximum(drop, root_drop(P[a], pins[s], wy[s], L, opts.leg_soft_reach_m))
     if np.any(drop > 0):
         n = max(1, int(round(ROOT_DROP_S * rate_hz)) | 1)
         drop = _smooth_cover(drop, n)
@@ -854,6 +862,38 @@ def retarget(actor, character, rot, trans, planted: dict, rate_hz: float, opts, 
     if reach:
         _reach(actor, character, rot, trans, fa, opts, rep)
     return rot, trans, rep
+
+
+HOLD_ON_M = 0.01           # a contact's pin holds on while the actor's ankle stays within this of where it stood
+HOLD_ON_S = 0.1            # ... for at most this long at each end
+
+
+def hold_on(planted, p, tol: float, n: int):
+    """(F,) the contacts `planted` (F,) bool (runs of 3 frames or more)
+    held on at each end, by up to n frames, while the ankle p (F, 3)
+    stays within tol (metres) of where it stood at that end: the foot
+    lock's contacts start after a foot has landed and end before it lifts
+    (its speed threshold, over smoothed noisy ankles), and in those frames a
+    character of other proportions, carrying the actor's angles, slides
+    its planted foot (measured: 8-50 cm/s in them, against under 1 inside
+    the contacts). All contacts at once (contacts x n)."""
+    F = len(planted)
+    out = np.asarray(planted, dtype=bool).copy()
+    if n < 1 or not out.any():
+        return out
+    edges = np.diff(np.concatenate([[0], out.astype(np.int8), [0]]))
+    s0, s1 = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    keep = s1 - s0 >= 3
+    s0, s1 = s0[keep], s1[keep]
+    steps = np.arange(1, n + 1)
+    for ref, sign in ((s1 - 1, 1), (s0, -1)):
+        idx = ref[:, None] + sign * steps[None, :]
+        inside = (idx >= 0) & (idx < F)
+        idx = np.clip(idx, 0, F - 1)
+        near = inside & (np.linalg.norm(p[idx] - p[ref][:, None, :], axis=-1) < tol)
+        run = np.cumprod(near, axis=1).astype(bool)        # up to the first frame that moved away
+        out[idx[run]] = True
+    return out
 
 
 HOLD_FLOOR_S = 0.25        # the body's rise over planted feet sunk below the hold's floor, smoothed over this
