@@ -268,6 +268,45 @@ def test_the_hold_raises_shoulders_lower_than_the_actors(walk, monkeypatch):
     assert own["shoulder_lift_m"] == 0.0
 
 
+def test_planted_feet_through_the_floor_raise_the_body_not_bend_the_knees(monkeypatch):
+    """The actor model standing, then its last third 6 mm into the floor
+    (the IK lets a planted sensor's noise touch 5 mm into it), onto the
+    same body 1.2x tall: the legs' solve would lift each ankle with a
+    straight knee, bending it by degrees (a straight leg bends by the square
+    root of what it lifts); the body rises instead, covering the sinking,
+    so the joints keep their rotations but for the 0.1 s where it starts,
+    and the feet never go through the floor."""
+    from mocap7.skeleton import fk as FK
+    actor = default_character()
+    ch = scaled_character(actor, 1.2)
+    F = 120
+    m = actor.tpose_motion(F)
+    rot, trans = m.rotations.copy(), m.translations.copy()
+    trans[80:, 0, 1] -= 0.006 / actor.skeleton.units_m
+    planted = {s: np.ones(F, dtype=bool) for s in RT.SIDES}
+    # (no soft reach: the T-pose's legs are straight, and the soft reach would bend them)
+    opts = SolveOptions(leg_soft_reach_m=0.0)
+
+    def turned_deg(r2):
+        return np.degrees(2 * np.arccos(np.clip(np.abs(np.sum(r2 * rot, axis=-1)), 0, 1))).max(axis=1)
+
+    r2, t2, rep = RT.retarget(actor, ch, rot.copy(), trans.copy(), planted, 100.0, opts)
+    assert rep["planted_floor_rise_cm_mean"] > 0.72 / 3
+    bent = turned_deg(r2)
+    assert np.all(bent[:80] < 1e-6) and np.all(bent[90:] < 1e-6) and bent[80:90].max() < 2.0
+    g, p = FK(ch.skeleton, r2, t2)
+    grot_T, gpos_T = RT.tpose_m(ch)
+    for s in RT.SIDES:
+        j = ch.roles[f"{s}_foot"]
+        pts = RT.foot_points(ch, s, gpos_T, grot_T, soles=True)
+        D = Q.mul(g[:, j], Q.conj(grot_T[j]))
+        low = p[:, j, 1] * ch.skeleton.units_m + np.min([Q.rotate(D, q)[:, 1] for q in pts], axis=0)
+        assert low.min() > -1e-4
+    monkeypatch.setattr(RT, "planted_floor_rise", lambda *a, **k: None)
+    r3, _, _ = RT.retarget(actor, ch, rot.copy(), trans.copy(), planted, 100.0, opts)
+    assert np.all(turned_deg(r3)[80:] > 2.0)
+
+
 def test_contacts_hold_on_while_the_ankle_stays_where_it_stood():
     """The foot lock's contact (frames 10-19) starts after the foot landed
     and ends before it lifts: its pins hold on at both ends while the

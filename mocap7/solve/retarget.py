@@ -30,7 +30,9 @@ only hold_floor: the body raised where planted feet sink below the hold):
      puts it over the contact (its mean, as the foot lock does) with its
      lowest sole point on the floor; the root follows the pins sideways and
      forwards (the legs keep their angles where the other proportions would
-     slide the foot); no foot below the floor at any time; the leg reaches
+     slide the foot), and rises where a planted foot would go through the
+     floor (planted_floor_rise: not the leg, whose knee a small lift bends
+     by degrees); no foot below the floor at any time; the leg reaches
      the rest by a two-bone solve in the plane the pose's knee bends in,
      never past full stretch (a soft reach from where the pose is: no knee
      pop);
@@ -691,6 +693,41 @@ def _foot_to_floor(character, side, g_foot, ankle, max_pitch):
 
 
 
+PLANTED_RISE_S = 0.1       # the body's rise over planted feet through the floor, smoothed over this (a Gaussian)
+
+
+def planted_floor_rise(character, G: dict, pins: dict, ws: dict, rate_hz: float):
+    """(F,) how far the whole body rises so that planted feet stand on the
+    floor at their pins rather than through it (their lowest sole point,
+    foot_points with soles, at the pose's foot rotation G {joint: (F, 4)}
+    and the pin's height {side: (F, 3)}): per frame the deeper planted foot
+    (times its contact weight ws {side: (F,)}), across the free frames
+    between contacts a straight line, covered smoothly (_smooth_cover over
+    PLANTED_RISE_S: a nearly straight leg bends by the square root of
+    whatever is left for it to lift); None
+    where no planted foot goes through. The actor's IK lets a foot touch
+    5 mm into the floor, with no sole under its toes: a nearly straight
+    standing leg that the legs' solve lifted by that much bent its knee by
+    degrees (a standing bow onto the actor's rig 1.2x tall: MPSAE 4.16 deg
+    before the retarget, 4.73 after, 4.39 with the body raised)."""
+    grot_T, gpos_T = tpose_m(character)
+    F = next(iter(ws.values())).shape[0]
+    sink, W = np.zeros(F), np.zeros(F)
+    for s in SIDES:
+        j = character.roles[f"{s}_foot"]
+        pts = foot_points(character, s, gpos_T, grot_T, soles=True)
+        D = Q.mul(G[j], Q.conj(grot_T[j]))
+        low = np.min([Q.rotate(D, p)[:, 1] for p in pts], axis=0) + pins[s][:, 1]
+        sink = np.maximum(sink, np.maximum(-low, 0.0) * ws[s])
+        W += ws[s]
+    on = W > 0.5
+    if not np.any(sink[on] > 0):
+        return None
+    t = np.arange(F)
+    n = max(1, int(round(PLANTED_RISE_S * rate_hz)) | 1)
+    return _smooth_cover(np.interp(t, t[on], sink[on]), n)
+
+
 def _legs_to(character, rot, G, P, pins: dict, ws: dict, opts, rep: dict) -> None:
     """The legs to their feet's targets: pins {side: (F, 3)} where the
     contact weights ws {side: (F,)} are on (sideways and forwards blended
@@ -858,6 +895,18 @@ def retarget(actor, character, rot, trans, planted: dict, rate_hz: float, opts, 
             if hips in sk.chain(j):
                 P[j] = P[j] - np.outer(drop, [0.0, 1.0, 0.0])
     rep["root_drop_cm_mean"] = round(float(np.mean(drop)) * 100, 3)
+    # planted feet through the floor at their pins: the body rises, not the leg
+    rise = planted_floor_rise(character, G, pins, wy, rate_hz) if opts.floor else None
+    if rise is not None:
+        want[:, 1] += rise
+        place_root(want)
+        up = np.outer(rise, [0.0, 1.0, 0.0])
+        for j in P:
+            if hips in sk.chain(j):
+                P[j] = P[j] + up
+        for s in SIDES:
+            pins[s][:, 1] += rise
+        rep["planted_floor_rise_cm_mean"] = round(float(np.mean(rise)) * 100, 3)
     _legs_to(character, rot, G, P, pins, ws, opts, rep)
     if reach:
         _reach(actor, character, rot, trans, fa, opts, rep)
