@@ -307,6 +307,26 @@ def test_planted_feet_through_the_floor_raise_the_body_not_bend_the_knees(monkey
     assert np.all(turned_deg(r3)[80:] > 2.0)
 
 
+def test_a_long_stand_follows_the_actors_own_shift():
+    """A 3 s stand whose body and feet shift 2 cm sideways with the weight
+    (the foot lock's 1 s mean follows such a shift on the actor), onto the
+    same body 1.2x tall: the character's standing feet shift 2.4 cm with it
+    and its legs keep their angles; pinned to the whole stand's mean, each
+    straight leg would bend to hold the foot back."""
+    actor = default_character()
+    ch = scaled_character(actor, 1.2)
+    F, rate = 300, 100.0
+    m = actor.tpose_motion(F)
+    rot, trans = m.rotations.copy(), m.translations.copy()
+    trans[:, 0, 0] += np.linspace(0.0, 0.02, F) / actor.skeleton.units_m
+    planted = {s: np.ones(F, dtype=bool) for s in RT.SIDES}
+    r2, t2, _ = RT.retarget(actor, ch, rot.copy(), trans.copy(), planted, rate, SolveOptions(leg_soft_reach_m=0.0))
+    turned = np.degrees(2 * np.arccos(np.clip(np.abs(np.sum(r2 * rot, axis=-1)), 0, 1))).max(axis=1)
+    assert turned[60:240].max() < 0.05
+    _, P = RT._fk_joints(ch.skeleton, r2, t2, [ch.roles["left_foot"]], ch.skeleton.units_m)[ch.roles["left_foot"]]
+    np.testing.assert_allclose(P[240, 0] - P[60, 0], 1.2 * 0.02 * 180 / (F - 1), rtol=0.02)
+
+
 def test_contacts_hold_on_while_the_ankle_stays_where_it_stood():
     """The foot lock's contact (frames 10-19) starts after the foot landed
     and ends before it lifts: its pins hold on at both ends while the

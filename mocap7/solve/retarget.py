@@ -860,9 +860,15 @@ def retarget(actor, character, rot, trans, planted: dict, rate_hz: float, opts, 
         if pl is None:
             pins[s], ws[s], wy[s] = P[legs[s][2]].copy(), np.zeros(F), np.zeros(F)
             continue
-        held = hold_on(pl, feet_a[s][1], HOLD_ON_M, max(int(round(HOLD_ON_S * rate_hz)), 1))
-        # (the whole contact's mean: a drift of the character's ankle over a contact is the proportions')
+        a = feet_a[s][1]
+        held = hold_on(pl, a, HOLD_ON_M, max(int(round(HOLD_ON_S * rate_hz)), 1))
+        # the whole contact's mean of the pose's ankle (its drift over a contact is the proportions'),
+        # plus k times the actor's own shift where it stands for long (the foot lock's FOOT_DRIFT_S:
+        # a standing foot shifts and rolls with the weight on it; pinned to its whole mean instead, a
+        # standing bow onto the actor's rig 1.2x tall bent its straight knees, MPSAE 4.39 -> 4.22 deg)
         pins[s], ws[s] = pin_contacts(P[legs[s][2]], held, rate_hz, drift_s=None)
+        shift_a = pin_contacts(a, held, rate_hz)[0] - pin_contacts(a, held, rate_hz, drift_s=None)[0]
+        pins[s][:, [0, 2]] += k * shift_a[:, [0, 2]]
         wy[s] = pin_contacts(P[legs[s][2]], pl, rate_hz, drift_s=None)[1] if np.any(held != pl) else ws[s]
     on = np.concatenate([feet_a[s][1][wy[s] > PLANTED_W, 1] - stand_a[s] for s in SIDES])
     off = float(np.median(on)) if len(on) else 0.0
