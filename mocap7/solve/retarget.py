@@ -717,7 +717,9 @@ def planted_floor_rise(character, G: dict, pins: dict, ws: dict, rate_hz: float)
         j = character.roles[f"{s}_foot"]
         pts = foot_points(character, s, gpos_T, grot_T, soles=True)
         D = Q.mul(G[j], Q.conj(grot_T[j]))
-        low = np.min([Q.rotate(D, p)[:, 1] for p in pts], axis=0) + pins[s][:, 1]
+        w, x, y, z = D[:, 0], D[:, 1], D[:, 2], D[:, 3]
+        row1 = np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)])   # D's matrix, row 1
+        low = np.minimum.reduce(pts @ row1, axis=0) + pins[s][:, 1]
         sink = np.maximum(sink, np.maximum(-low, 0.0) * ws[s])
         W += ws[s]
     on = W > 0.5
@@ -866,9 +868,9 @@ def retarget(actor, character, rot, trans, planted: dict, rate_hz: float, opts, 
         # plus k times the actor's own shift where it stands for long (the foot lock's FOOT_DRIFT_S:
         # a standing foot shifts and rolls with the weight on it; pinned to its whole mean instead, a
         # standing bow onto the actor's rig 1.2x tall bent its straight knees, MPSAE 4.39 -> 4.22 deg)
-        pins[s], ws[s] = pin_contacts(P[legs[s][2]], held, rate_hz, drift_s=None)
-        shift_a = pin_contacts(a, held, rate_hz)[0] - pin_contacts(a, held, rate_hz, drift_s=None)[0]
-        pins[s][:, [0, 2]] += k * shift_a[:, [0, 2]]
+        # (pin_contacts is linear in the positions: pin(P) + k (pin_1s(a) - pin(a)) = pin(P - k a) + k pin_1s(a))
+        pins[s], ws[s] = pin_contacts(P[legs[s][2]] - k * a, held, rate_hz, drift_s=None)
+        pins[s] += k * pin_contacts(a, held, rate_hz)[0]
         wy[s] = pin_contacts(P[legs[s][2]], pl, rate_hz, drift_s=None)[1] if np.any(held != pl) else ws[s]
     on = np.concatenate([feet_a[s][1][wy[s] > PLANTED_W, 1] - stand_a[s] for s in SIDES])
     off = float(np.median(on)) if len(on) else 0.0
