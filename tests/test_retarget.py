@@ -381,10 +381,11 @@ def test_feet_sunk_below_the_holds_floor_raise_the_body_never_lower_it():
     np.testing.assert_array_equal(trans, keep)
 
 
-def test_the_root_follows_planted_feet_across_only():
+def test_the_root_follows_planted_feet_across_and_up_never_down():
     """Where a foot is planted the root moves by its ankle's offset from its
-    pin (both feet: their mean by weight), between contacts along a line, not
-    up and down."""
+    pin (both feet: their mean by weight), between contacts along a line;
+    up where the pins stand higher than the pose's ankles (a straight leg
+    does not bend to lift a planted foot), never down."""
     F = 400
     w = {"left": np.zeros(F), "right": np.zeros(F)}
     w["left"][20:120] = 1.0
@@ -394,8 +395,10 @@ def test_the_root_follows_planted_feet_across_only():
     off["left"][:, 0] = 0.02 * w["left"]
     off["left"][:, 1] = 0.05 * w["left"]
     off["right"][:, 0] = -0.02 * w["right"]
+    off["right"][:, 1] = -0.03 * w["right"]                                    # a pin lower: the leg reaches down
     out = RT.root_follow(off, w, 100.0)
-    assert np.all(out[:, 1] == 0.0)
+    assert out[70, 1] == pytest.approx(0.05, abs=1e-4) and out[220, 1] == pytest.approx(0.0, abs=1e-6)
+    assert np.all(out[:, 1] >= 0.0) and out[300, 1] == pytest.approx(0.025 - 0.015, abs=1e-3)
     assert out[70, 0] == pytest.approx(0.02, abs=1e-4)
     assert out[220, 0] == pytest.approx(-0.02, abs=1e-4)
     assert out[300, 0] == pytest.approx(0.0, abs=1e-4)                         # both planted: their mean

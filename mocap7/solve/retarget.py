@@ -587,15 +587,19 @@ ROOT_FOLLOW_S = 0.1         # the root's following of the planted feet, smoothed
 
 
 def root_follow(offsets: dict, w: dict, rate_hz: float):
-    """(F, 3) how far the root moves sideways and forwards so that the
-    planted feet stand on their pins with the pose's angles: per foot,
+    """(F, 3) how far the root moves sideways and forwards (and up) so that
+    the planted feet stand on their pins with the pose's angles: per foot,
     offsets {side: (F, 3)} from its ankle to its pin times its contact
     weight w {side: (F,)} (0 free, 1 planted); the mean over the feet by
     their weights where one is planted (weight sum over 0.5), across the
     free frames between contacts a straight line from one contact's to the
-    next, smoothed (ROOT_FOLLOW_S). Up and down the root keeps its path
-    (the feet's heights are the legs' to reach: measured, following them
-    with the hips bends the swing legs more). None without contacts."""
+    next, smoothed (ROOT_FOLLOW_S). Up, only where the planted feet's pins
+    stand higher than the pose puts them (their weighted mean's rise): a
+    leg does not bend its nearly straight knee to lift a planted foot, the
+    body rises (measured on the retarget table: the thighs 1.4x 4.34 ->
+    4.28 deg, the robot 5.91 -> 5.88; following them down too, the robot
+    5.97, the default 4.68: the legs reach down, and root_drop lowers the
+    hips where they cannot). None without contacts."""
     sides = list(offsets)
     W = np.sum([w[s] for s in sides], axis=0)
     on = W > 0.5
@@ -605,7 +609,8 @@ def root_follow(offsets: dict, w: dict, rate_hz: float):
     d = num[on] / W[on, None]
     t = np.arange(len(W))
     out = np.zeros((len(W), 3))
-    for i in (0, 2):
+    d[:, 1] = np.maximum(d[:, 1], 0.0)
+    for i in range(3):
         out[:, i] = gaussian_smooth(np.interp(t, t[on], d[:, i]), ROOT_FOLLOW_S * rate_hz)
     return out
 
