@@ -27,12 +27,13 @@ only hold_floor: the body raised where planted feet sink below the hold):
   3. only what contacts need: where the actor's foot was planted (the foot
      lock's contacts, held on sideways while the actor's ankle stays where
      it stood: hold_on), the character's ankle is pinned where its own pose
-     puts it over the contact (its mean, as the foot lock does) with its
-     lowest sole point on the floor; the root follows the pins sideways and
-     forwards (the legs keep their angles where the other proportions would
-     slide the foot), and rises where a planted foot would go through the
-     floor (planted_floor_rise: not the leg, whose knee a small lift bends
-     by degrees); no foot below the floor at any time; the leg reaches
+     puts it over the contact (its mean, plus k times the actor's own shift
+     where it stands for long, as the foot lock does) with its lowest sole
+     point on the floor; the root follows the pins sideways and forwards
+     (the legs keep their angles where the other proportions would slide
+     the foot) and up, never down, and rises where a planted foot would go
+     through the floor (planted_floor_rise): a nearly straight knee bends by
+     degrees for a lift of millimetres; no foot below the floor at any time; the leg reaches
      the rest by a two-bone solve in the plane the pose's knee bends in,
      never past full stretch (a soft reach from where the pose is: no knee
      pop);
@@ -698,7 +699,7 @@ def _foot_to_floor(character, side, g_foot, ankle, max_pitch):
 
 
 
-PLANTED_RISE_S = 0.1       # the body's rise over planted feet through the floor, smoothed over this (a Gaussian)
+PLANTED_RISE_S = 0.1       # the body's rise over planted feet through the floor, covered smoothly over this
 
 
 def planted_floor_rise(character, G: dict, pins: dict, ws: dict, rate_hz: float):
