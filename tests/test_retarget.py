@@ -475,7 +475,7 @@ def test_the_actors_own_rig_is_not_retargeted(walk, monkeypatch):
     nearer their hold's height, never lower."""
     truth, actor, streams = walk
     res = _solve(streams, actor)
-    assert set(res.report["retarget"]) == {"mode", "root_scale", "hold_floor_rise_cm_mean"}
+    assert set(res.report["retarget"]) == {"mode", "root_scale", "hold_floor_rise_cm_mean", "hold_floor_rise_cm_max"}
     assert res.report["retarget"]["root_scale"] == 1.0
     assert 0.0 < res.report["retarget"]["hold_floor_rise_cm_mean"] < 1.0
     assert res.report["calibration"]["ratios"] == {"leg": 1.0, "arm": 1.0, "spine": 1.0}

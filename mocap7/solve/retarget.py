@@ -1001,6 +1001,7 @@ def hold_floor(character, rot, trans, planted: dict, rate_hz: float, hold, rep: 
         up = Q.inv_rotate(_fk_joints(sk, rot, trans, [par], um)[par][0], up)
     trans[:, mover] += up / um
     rep["hold_floor_rise_cm_mean"] = round(float(np.mean(rise)) * 100, 3)
+    rep["hold_floor_rise_cm_max"] = round(float(np.max(rise)) * 100, 3)
 
 
 #: `reach`: the body parts a hand keeps its place to where it comes near them
