@@ -198,3 +198,22 @@ def test_foot_contacts_pin_a_planted_foot_and_release_it():
     assert np.linalg.norm(out[200:, 0] - noisy[200:, 0], axis=-1).max() < 1e-9   # released: the target itself
     step = np.linalg.norm(np.diff(out[:, 0], axis=0), axis=-1)
     assert step.max() < 0.03                                    # no jump at the release
+
+
+def test_hold_floor_follows_sunk_planted_feet_up_only_and_holds_while_free():
+    """The live hold floor (the actor's own rig): planted ankles standing
+    1 cm below their hold heights raise the body towards 1 cm (a lag of
+    0.25 s: 63 % after 0.25 s, all of it within 1.5 s); with no foot
+    planted the rise holds; feet standing higher than in the hold take it
+    back to none, never below (the body is never lowered)."""
+    from mocap7.solve.causal import HoldFloor
+    rate = 100.0
+    hf = HoldFloor(rate, np.array([0.10, 0.10]))
+    w = np.ones((150, 2))
+    rise = hf.push(np.full((150, 2), 0.09), w)
+    assert rise[24] == pytest.approx(0.01 * (1 - np.exp(-1.0)), abs=3e-4) and rise[-1] == pytest.approx(0.01, abs=1e-4)
+    assert np.all(np.diff(rise) >= 0)
+    free = hf.push(np.full((50, 2), 0.30), np.zeros((50, 2)))
+    np.testing.assert_allclose(free, rise[-1])
+    high = hf.push(np.full((300, 2), 0.12), np.ones((300, 2)))      # standing higher: back to 0, not below
+    assert np.all(high >= 0.0) and high[-1] < 1e-4

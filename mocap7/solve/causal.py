@@ -425,6 +425,36 @@ class FixedLagSmoother:
         return y
 
 
+# ---------------------------------------------------------------- the hold's floor
+
+HOLD_FLOOR_S = 0.25        # the rise follows the planted feet's sinking with this time constant (retarget.HOLD_FLOOR_S)
+
+
+class HoldFloor:
+    """retarget.hold_floor made causal (the actor's own rig): where a
+    planted ankle target stands lower than it stood in the hold (hold (A,)
+    heights, metres), the whole body rises by as much, never down: per frame
+    the deeper planted foot's sinking times its contact weight, followed by
+    a first-order lag of HOLD_FLOOR_S while a foot is planted (weights
+    summing over 0.5) and held while none is. push(y (n, A) ankle target
+    heights, w (n, A) contact weights) -> the rise (n,) metres."""
+
+    def __init__(self, rate_hz: float, hold: np.ndarray):
+        self.hold = np.asarray(hold, dtype=float).copy()
+        self.a = 1.0 - float(np.exp(-1.0 / max(HOLD_FLOOR_S * float(rate_hz), 1e-9)))
+        self.rise = 0.0
+
+    def push(self, y: np.ndarray, w: np.ndarray) -> np.ndarray:
+        sink = np.max(np.maximum(self.hold - y, 0.0) * w, axis=1)
+        on = np.sum(w, axis=1) > 0.5
+        out = np.empty(len(y))
+        for i in range(len(y)):           # frames of one arrival
+            if on[i]:
+                self.rise += self.a * (sink[i] - self.rise)
+            out[i] = self.rise
+        return out
+
+
 # ---------------------------------------------------------------- foot contacts
 
 CONTACT_SPEED = 0.15       # m/s: as targets.foot_lock
@@ -478,11 +508,15 @@ class FootContacts:
         self.on[:] = False
         self.w[:] = 0.0
 
-    def push(self, p: np.ndarray) -> np.ndarray:
+    def push(self, p: np.ndarray, weights: bool = False):
+        """The ankle targets (n, A, 3) of one arrival's frames, pinned; with weights, also each
+        frame's contact weights (n, A) (0 free, 1 planted, the blend between)."""
         out = np.empty_like(p)
+        w = np.empty(p.shape[:2])
         for i in range(p.shape[0]):       # frames of one arrival
             out[i] = self._step(p[i])
-        return out
+            w[i] = self.w
+        return (out, 0.5 - 0.5 * np.cos(np.pi * w)) if weights else out
 
     def _step(self, p):
         self.frames += 1

@@ -52,6 +52,7 @@ from .causal import (
     CausalClean,
     FixedLagSmoother,
     FootContacts,
+    HoldFloor,
     smoothing_kernel,
     smoothing_lag,
 )
@@ -286,6 +287,7 @@ class OnlineSolver:
         self.messages: list[str] = []
         self.problem = ""                     # why the last calibration attempt failed
         self.contacts: FootContacts | None = None
+        self.hold_floor: HoldFloor | None = None
         self.consts: dict | None = None
         self.gone: set = set()
 
@@ -342,13 +344,17 @@ class OnlineSolver:
         tg = dict(self.consts, wpos=wpos, wquat=wquat)
         feet = sensor_bones(cal, wpos, wquat, ["left_foot", "right_foot"])
         ank = np.stack([feet["left_foot"][1], feet["right_foot"][1]], axis=1)
+        w = None
         if self.foot_lock:
-            ank = self.contacts.push(ank)
+            ank, w = self.contacts.push(ank, weights=True)
         tg["p_left_ankle"], tg["p_right_ankle"] = ank[:, 0], ank[:, 1]
         rot, trans, _ = body_ik.ik_block(self.actor, cal, tg, self.opts, self.chest_ok, self.tpose)
         if self.actor is not self.character:
             # (its feet are kept on the floor, not pinned over contacts: those the batch sees whole)
             rot, trans, _ = RT.retarget(self.actor, self.character, rot, trans, {}, self.rate, self.opts)
+        elif w is not None and self.hold_floor is not None and self.opts.floor:
+            # the actor's own rig: the body rises where planted feet sink below the hold's floor
+            RT.raise_root(self.character, rot, trans, self.hold_floor.push(ank[..., 1], w))
         self.solved += m
         return Solved(idx, arr, rot, trans)
 
@@ -474,6 +480,7 @@ class OnlineSolver:
         feet = sensor_bones(cal, wpos, wquat, ["left_foot", "right_foot"])
         low = np.array([np.median(feet[f][1][:, 1]) for f in ("left_foot", "right_foot")])
         self.contacts = FootContacts(self.rate, low)
+        self.hold_floor = HoldFloor(self.rate, low)
 
     # ------------------------------------------------------------ state
     def _watch_sensors(self) -> None:

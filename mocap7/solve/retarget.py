@@ -959,6 +959,19 @@ def hold_on(planted, p, tol: float, n: int):
     return out
 
 
+def raise_root(character, rot, trans, rise) -> None:
+    """The whole body raised by rise (F,) metres: the joint that places the
+    hips (_mover) moved up in the world (trans written in place)."""
+    sk = character.skeleton
+    mover = _mover(sk, character.roles["hips"])
+    up = np.zeros((len(rise), 3))
+    up[:, 1] = rise
+    par = sk.parents[mover]
+    if par >= 0:
+        up = Q.inv_rotate(_fk_joints(sk, rot, trans, [par], sk.units_m)[par][0], up)
+    trans[:, mover] += up / sk.units_m
+
+
 HOLD_FLOOR_S = 0.25        # the body's rise over planted feet sunk below the hold's floor, smoothed over this
 
 
@@ -993,13 +1006,7 @@ def hold_floor(character, rot, trans, planted: dict, rate_hz: float, hold, rep: 
         return
     t = np.arange(F)
     rise = gaussian_smooth(np.interp(t, t[on], sink[on]), HOLD_FLOOR_S * rate_hz)
-    mover = _mover(sk, roles["hips"])
-    up = np.zeros((F, 3))
-    up[:, 1] = rise
-    par = sk.parents[mover]
-    if par >= 0:
-        up = Q.inv_rotate(_fk_joints(sk, rot, trans, [par], um)[par][0], up)
-    trans[:, mover] += up / um
+    raise_root(character, rot, trans, rise)
     rep["hold_floor_rise_cm_mean"] = round(float(np.mean(rise)) * 100, 3)
     rep["hold_floor_rise_cm_max"] = round(float(np.max(rise)) * 100, 3)
 
