@@ -877,7 +877,7 @@ def retarget(actor, character, rot, trans, planted: dict, rate_hz: float, opts, 
         # (pin_contacts is linear in the positions: pin(P) + k (pin_1s(a) - pin(a)) = pin(P - k a) + k pin_1s(a))
         pins[s], ws[s] = pin_contacts(P[legs[s][2]] - k * a, held, rate_hz, drift_s=None)
         pins[s] += k * pin_contacts(a, held, rate_hz)[0]
-        wy[s] = pin_contacts(P[legs[s][2]], pl, rate_hz, drift_s=None)[1] if np.any(held != pl) else ws[s]
+        wy[s] = pin_contacts(np.empty((F, 0)), pl, rate_hz, drift_s=None)[1] if np.any(held != pl) else ws[s]
     on = np.concatenate([feet_a[s][1][wy[s] > PLANTED_W, 1] - stand_a[s] for s in SIDES])
     off = float(np.median(on)) if len(on) else 0.0
     rep["actor_floor_offset_cm"] = round(off * 100, 3)
@@ -996,8 +996,7 @@ def hold_floor(character, rot, trans, planted: dict, rate_hz: float, hold, rep: 
     fk = _fk_joints(sk, rot, trans, [j for s in SIDES for j in points[s]], um)
     sink, W = np.zeros(F), np.zeros(F)
     for s in SIDES:
-        ankle = fk[roles[f"{s}_foot"]][1]
-        _, w = pin_contacts(ankle, planted[s], rate_hz, drift_s=None)
+        _, w = pin_contacts(np.empty((F, 0)), planted[s], rate_hz, drift_s=None)     # (the weights alone)
         depth = np.max([np.median(fk[j][1][a0:a1, 1]) - fk[j][1][:, 1] for j in points[s]], axis=0)
         sink = np.maximum(sink, np.maximum(depth, 0.0) * w)
         W += w

@@ -309,7 +309,8 @@ def pin_contacts(p_ankle, planted, rate_hz, inplace=False, drift_s: float | None
     transition blends over 0.1 s (a raised cosine) to the anchor held at the
     contact's ends; where two contacts' blends meet, the one that weighs
     more (the earlier on a tie). Returns the targets (into p_ankle when
-    inplace) and the contact weights (F,) (1 planted, 0 free).
+    inplace) and the contact weights (F,) (1 planted, 0 free); p_ankle may
+    have any number of columns (none: the weights alone).
 
     All contacts at once: the anchors from one running sum of the take (a
     frame's window cut at its contact's ends), each free frame weighed by
@@ -327,7 +328,7 @@ def pin_contacts(p_ankle, planted, rate_hz, inplace=False, drift_s: float | None
         return out, wgt
     n = max(int(round(0.1 * rate_hz)), 1)
     k = max(int(round(drift_s * rate_hz)), 1) | 1 if drift_s is not None else F + 1
-    csum = np.zeros((F + 1, 3))
+    csum = np.zeros((F + 1, p_ankle.shape[1]))
     np.cumsum(p_ankle, axis=0, out=csum[1:])
     # inside the contacts: the contact's mean, or the centred mean over k frames cut at its ends
     L = s1 - s0
@@ -336,7 +337,7 @@ def pin_contacts(p_ankle, planted, rate_hz, inplace=False, drift_s: float | None
     short = (L <= k)[cid]
     lo = np.where(short, s0[cid], np.maximum(f_in - k // 2, s0[cid]))
     hi = np.where(short, s1[cid], np.minimum(f_in + k // 2 + 1, s1[cid]))
-    anchor = np.zeros((F, 3))
+    anchor = np.zeros((F, p_ankle.shape[1]))
     anchor[f_in] = (csum[hi] - csum[lo]) / (hi - lo)[:, None]
     wgt[f_in] = 1.0
     first, last = anchor[s0], anchor[s1 - 1]
