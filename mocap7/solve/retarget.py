@@ -587,6 +587,13 @@ def _smooth_cover(x, n):
 ROOT_FOLLOW_S = 0.1         # the root's following of the planted feet, smoothed over this (a Gaussian's sigma)
 
 
+def across_free(v, on):
+    """v (F,) where `on` (F,) bool (a foot planted), a straight line from one contact's value to the
+    next across the frames between (the first and last held to the take's ends)."""
+    t = np.arange(len(on))
+    return np.interp(t, t[on], v[on])
+
+
 def root_follow(offsets: dict, w: dict, rate_hz: float):
     """(F, 3) how far the root moves sideways and forwards (and up) so that
     the planted feet stand on their pins with the pose's angles: per foot,
@@ -607,12 +614,11 @@ def root_follow(offsets: dict, w: dict, rate_hz: float):
     if not np.any(on):
         return None
     num = np.sum([offsets[s] for s in sides], axis=0)
-    d = num[on] / W[on, None]
-    t = np.arange(len(W))
-    out = np.zeros((len(W), 3))
+    d = num / np.maximum(W, 1e-12)[:, None]
     d[:, 1] = np.maximum(d[:, 1], 0.0)
+    out = np.zeros((len(W), 3))
     for i in range(3):
-        out[:, i] = gaussian_smooth(np.interp(t, t[on], d[:, i]), ROOT_FOLLOW_S * rate_hz)
+        out[:, i] = gaussian_smooth(across_free(d[:, i], on), ROOT_FOLLOW_S * rate_hz)
     return out
 
 
@@ -638,6 +644,19 @@ def root_drop(base, target, w, L, soft):
     return np.where(Q.norm(v) > reach, d, 0.0) * np.clip(w, 0.0, 1.0)
 
 
+def _foot_low(character, side, g_foot):
+    """A foot's sole points (P, 3) (foot_points with soles, T-pose, from the ankle), its turn from
+    the T-pose D (F, 4) at the global rotations g_foot (F, 4), and the height of its lowest point
+    relative to the ankle (F,) (row 1 of D's matrix times each point)."""
+    grot_T, gpos_T = tpose_m(character)
+    j = character.roles[f"{side}_foot"]
+    pts = foot_points(character, side, gpos_T, grot_T, soles=True)
+    D = Q.mul(g_foot, Q.conj(grot_T[j]))
+    w, x, y, z = D[:, 0], D[:, 1], D[:, 2], D[:, 3]
+    row1 = np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)])   # (3, F)
+    return pts, D, np.minimum.reduce(pts @ row1, axis=0)
+
+
 def _foot_to_floor(character, side, g_foot, ankle, max_pitch):
     """Where a foot (global rotations g_foot (F, 4), ankles (F, 3)) would go
     through the floor, it turns about its own sideways axis through the ankle
@@ -649,14 +668,10 @@ def _foot_to_floor(character, side, g_foot, ankle, max_pitch):
     (the first column of its rotation matrix M) are, by Rodrigues' formula,
     cos(phi) A + sin(phi) B + (1 - cos(phi)) C per point, with A, B, C made
     once from M's rows: the turn is found by bisection on those."""
-    grot_T, gpos_T = tpose_m(character)
+    grot_T, _ = tpose_m(character)
     j = character.roles[f"{side}_foot"]
-    pts = foot_points(character, side, gpos_T, grot_T, soles=True)          # (P, 3)
     out_g, out_y = g_foot.copy(order="K"), ankle[:, 1].copy()
-    D = Q.mul(g_foot, Q.conj(grot_T[j]))
-    w, x, y, z = D[:, 0], D[:, 1], D[:, 2], D[:, 3]
-    row1 = np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)])   # (3, F): M's row 1
-    low = np.minimum.reduce(pts @ row1, axis=0)                             # the lowest point's height, as it is
+    pts, D, low = _foot_low(character, side, g_foot)                        # the lowest point's height, as it is
     bad = np.flatnonzero(ankle[:, 1] + low < 0.0)
     if len(bad) == 0:
         return out_g, out_y
@@ -716,24 +731,17 @@ def planted_floor_rise(character, G: dict, pins: dict, ws: dict, rate_hz: float)
     standing leg that the legs' solve lifted by that much bent its knee by
     degrees (a standing bow onto the actor's rig 1.2x tall: MPSAE 4.16 deg
     before the retarget, 4.73 after, 4.39 with the body raised)."""
-    grot_T, gpos_T = tpose_m(character)
     F = next(iter(ws.values())).shape[0]
     sink, W = np.zeros(F), np.zeros(F)
     for s in SIDES:
-        j = character.roles[f"{s}_foot"]
-        pts = foot_points(character, s, gpos_T, grot_T, soles=True)
-        D = Q.mul(G[j], Q.conj(grot_T[j]))
-        w, x, y, z = D[:, 0], D[:, 1], D[:, 2], D[:, 3]
-        row1 = np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)])   # D's matrix, row 1
-        low = np.minimum.reduce(pts @ row1, axis=0) + pins[s][:, 1]
+        low = _foot_low(character, s, G[character.roles[f"{s}_foot"]])[2] + pins[s][:, 1]
         sink = np.maximum(sink, np.maximum(-low, 0.0) * ws[s])
         W += ws[s]
     on = W > 0.5
     if not np.any(sink[on] > 0):
         return None
-    t = np.arange(F)
     n = max(1, int(round(PLANTED_RISE_S * rate_hz)) | 1)
-    return _smooth_cover(np.interp(t, t[on], sink[on]), n)
+    return _smooth_cover(across_free(sink, on), n)
 
 
 def _legs_to(character, rot, G, P, pins: dict, ws: dict, opts, rep: dict) -> None:
@@ -845,6 +853,15 @@ def retarget(actor, character, rot, trans, planted: dict, rate_hz: float, opts, 
         trans[:, mover] = sk.offsets[mover] + delta / um
 
     place_root(want)
+
+    def move_root(delta):
+        """The whole body moved by delta (F, 3) metres: the root's path and the legs' positions P."""
+        want[:] += delta
+        place_root(want)
+        for j in P:
+            if hips in sk.chain(j):
+                P[j] = P[j] + delta
+
     # ---- 3. the feet: pinned where the actor's were planted, on the floor, never below it
     grot_T, gpos_T = tpose_m(character)
     legs = {s: tuple(roles[f"{s}_{x}"] for x in LIMB_JOINTS["leg"]) for s in SIDES}
@@ -888,11 +905,7 @@ def retarget(actor, character, rot, trans, planted: dict, rate_hz: float, opts, 
     # legs and hips turn the same angles over other lengths), the whole body moves, not the legs' angles
     shift = root_follow({s: pins[s] - P[legs[s][2]] for s in SIDES}, ws, rate_hz)
     if shift is not None:
-        want += shift
-        place_root(want)
-        for j in P:
-            if hips in sk.chain(j):
-                P[j] = P[j] + shift
+        move_root(shift)
         rep["root_follow_cm_mean"] = round(float(np.mean(Q.norm(shift))) * 100, 3)
     # the hips go down where a planted foot is out of the leg's reach (smoothly, never up)
     drop = np.zeros(F)
@@ -903,21 +916,12 @@ def retarget(actor, character, rot, trans, planted: dict, rate_hz: float, opts, 
     if np.any(drop > 0):
         n = max(1, int(round(ROOT_DROP_S * rate_hz)) | 1)
         drop = _smooth_cover(drop, n)
-        want[:, 1] -= drop
-        place_root(want)
-        for j in P:
-            if hips in sk.chain(j):
-                P[j] = P[j] - np.outer(drop, [0.0, 1.0, 0.0])
+        move_root(np.outer(-drop, [0.0, 1.0, 0.0]))
     rep["root_drop_cm_mean"] = round(float(np.mean(drop)) * 100, 3)
     # planted feet through the floor at their pins: the body rises, not the leg
     rise = planted_floor_rise(character, G, pins, wy, rate_hz) if opts.floor else None
     if rise is not None:
-        want[:, 1] += rise
-        place_root(want)
-        up = np.outer(rise, [0.0, 1.0, 0.0])
-        for j in P:
-            if hips in sk.chain(j):
-                P[j] = P[j] + up
+        move_root(np.outer(rise, [0.0, 1.0, 0.0]))
         for s in SIDES:
             pins[s][:, 1] += rise
         rep["planted_floor_rise_cm_mean"] = round(float(np.mean(rise)) * 100, 3)
@@ -1003,8 +1007,7 @@ def hold_floor(character, rot, trans, planted: dict, rate_hz: float, hold, rep: 
     on = W > 0.5
     if not np.any(on):
         return
-    t = np.arange(F)
-    rise = gaussian_smooth(np.interp(t, t[on], sink[on]), HOLD_FLOOR_S * rate_hz)
+    rise = gaussian_smooth(across_free(sink, on), HOLD_FLOOR_S * rate_hz)
     raise_root(character, rot, trans, rise)
     rep["hold_floor_rise_cm_mean"] = round(float(np.mean(rise)) * 100, 3)
     rep["hold_floor_rise_cm_max"] = round(float(np.max(rise)) * 100, 3)

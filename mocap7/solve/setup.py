@@ -374,15 +374,7 @@ def first_hold(pos: np.ndarray, rate_hz: float, pose: str = "auto", near: int | 
             read[i] = _read_window(pos, rate_hz, *windows[i], up, pose, sites)
         return read[i]
 
-    if near is not None:
-        for i, (a, b) in enumerate(windows):
-            if (a - 2 <= near < b or 0 <= a - near <= 2 * rate_hz) and hold(i) is not None:
-                return read[i]
-    for i, (a, b) in enumerate(windows):
-        if b - a >= rate_hz and hold(i) is not None:
-            return read[i]
-    holds = [hd for hd in (hold(i) for i in range(len(windows))) if hd is not None]
-    return max(holds, key=lambda hd: hd.window[1] - hd.window[0]) if holds else None
+    return _pick(windows, hold, near, rate_hz)
 
 
 NEAR_TRANSMITTER_M = 1.6   # a sensor this close to the transmitter may be near the body on both branches
@@ -431,17 +423,18 @@ def pick_hold(holds: list, near: int | None = None, rate_hz: float = 30.0):
     points at -- containing it or the first starting within 2 s after it; else the first that
     lasts a second (a take starts with its calibration: a later still moment -- an actor standing
     with the arms down, or arms out -- is in a pose too), else the longest."""
-    if not holds:
-        return None
-    if near is not None:
-        for hd in holds:
-            a, b = hd.window
-            if a - 2 <= near < b or 0 <= a - near <= 2 * rate_hz:
-                return hd
-    for hd in holds:
-        if hd.window[1] - hd.window[0] >= rate_hz:
-            return hd
-    return max(holds, key=lambda hd: hd.window[1] - hd.window[0])
+    return _pick([hd.window for hd in holds], holds.__getitem__, near, rate_hz)
+
+
+def _pick(windows: list, hold, near: int | None, rate_hz: float):
+    """pick_hold's rule over still windows [(a, b)], each read as hold(i) (a Hold or None) in the
+    order the rule prefers them, the first that reads as a hold taken."""
+    n = [b - a for a, b in windows]
+    order = [i for i, (a, b) in enumerate(windows)
+             if near is not None and (a - 2 <= near < b or 0 <= a - near <= 2 * rate_hz)]
+    order += [i for i in range(len(windows)) if n[i] >= rate_hz]
+    order += sorted(range(len(windows)), key=lambda i: -n[i])           # (stable: the first of the longest)
+    return next((hd for hd in map(hold, order) if hd is not None), None)
 
 
 # ------------------------------------------------------------------ which bird is where
