@@ -406,6 +406,41 @@ def test_the_root_follows_planted_feet_across_and_up_never_down():
     assert RT.root_follow(off, {s: np.zeros(F) for s in w}, 100.0) is None
 
 
+def test_both_feet_planted_the_root_spares_the_straight_leg():
+    """A lunge: the back leg nearly straight, the front one bent, their pins
+    off the pose's ankles by different amounts. The root's move is the one
+    that turns the legs' bones least: along the straight leg it takes that
+    leg's offset (its knee would bend by degrees for millimetres), across it
+    the two share; with one foot planted it takes that foot's whole offset.
+    The rank-one solve is the 3 x 3 least squares'."""
+    F = 3
+    upper, lower = 0.45, 0.42
+    back = np.tile([0.0, -0.86, -0.15], (F, 1))                     # hip -> ankle, 2 deg short of straight
+    front = np.tile([0.0, -0.62, 0.35], (F, 1))                     # bent
+    legs = {"left": RT.leg_stiffness(back, upper, lower), "right": RT.leg_stiffness(front, upper, lower)}
+    u_b = legs["left"][0][0]
+    o_b = np.tile(0.02 * u_b, (F, 1))                               # the back pin 2 cm further along its leg
+    o_f = np.tile([0.0, 0.0, -0.02], (F, 1))
+    w = {"left": np.ones(F), "right": np.ones(F)}
+    w["right"][2] = 0.0
+    off = {"left": o_b * w["left"][:, None], "right": o_f * w["right"][:, None]}
+    x = RT._least_turn(off, w, legs, ["left", "right"])
+    # against the direct solve of sum w M (o - x) = 0
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for s in ("left", "right"):
+        u, cx, ca = (v[0] for v in legs[s])
+        M = cx * np.eye(3) + (ca - cx) * np.outer(u, u)
+        A += w[s][0] * M
+        b += M @ off[s][0]
+    np.testing.assert_allclose(x[0], np.linalg.solve(A, b), atol=1e-9)
+    assert abs(float(x[0] @ u_b) - 0.02) < 0.002                     # the straight leg keeps its length
+    mean = 0.5 * (o_b[0] + o_f[0])                                   # the feet's mean would bend it
+    assert abs(float(mean @ u_b) - 0.02) > 0.005
+    np.testing.assert_allclose(x[2], o_b[2], atol=1e-9)               # one foot planted: all of its offset
+    assert legs["left"][2][0] > 50 * legs["right"][2][0]             # a straight knee is stiff along the leg
+
+
 def test_wide_hips_roll_less_and_the_legs_keep_their_turns(walk):
     """A pelvis rolled 10 deg on hips 3x wider than the actor's (scaled): the
     hip joints stand as far above each other as the actor's would, every

@@ -31,7 +31,8 @@ only hold_floor: the body raised where planted feet sink below the hold):
      where it stands for long, as the foot lock does) with its lowest sole
      point on the floor; the root follows the pins sideways and forwards
      (the legs keep their angles where the other proportions would slide
-     the foot) and up, never down, and rises where a planted foot would go
+     the foot; with both feet planted, the move that turns the legs' bones
+     least: a nearly straight leg keeps its length) and up, never down, and rises where a planted foot would go
      through the floor (planted_floor_rise): a nearly straight knee bends by
      degrees for a lift of millimetres; no foot below the floor at any time; the leg reaches
      the rest by a two-bone solve in the plane the pose's knee bends in,
@@ -594,32 +595,87 @@ def across_free(v, on):
     return np.interp(t, t[on], v[on])
 
 
-def root_follow(offsets: dict, w: dict, rate_hz: float):
+KNEE_SIN_MIN = 0.05         # a knee this near straight (sin of its angle) is taken as this bent: how stiff it is
+
+
+def leg_stiffness(v, upper: float, lower: float):
+    """How much a planted leg's bones turn for its ankle moved by e (3,)
+    relative to its hip, linearised: the sum over thigh and shank of their
+    squared turns (rad^2) is c_across |e_across|^2 + c_along (e . u)^2, for
+    the leg from hip to ankle v (F, 3) (metres) of bones upper and lower long,
+    u its direction. Across, the whole leg swings: each bone by |e| / d; along,
+    the knee bends by d e / (upper lower sin(knee)) and each bone turns by half
+    of it. A nearly straight knee bends by degrees for millimetres along the
+    leg (sin(knee) held from KNEE_SIN_MIN). Returns (u (F, 3), c_across (F,),
+    c_along (F,))."""
+    d = np.maximum(Q.norm(v), 1e-6)
+    u = Q.unscale(v, d)
+    cos_k = np.clip((upper * upper + lower * lower - d * d) / (2.0 * upper * lower), -1.0, 1.0)
+    sin_k = np.maximum(np.sqrt(1.0 - cos_k * cos_k), KNEE_SIN_MIN)
+    return u, 2.0 / (d * d), 0.5 * (d / (upper * lower * sin_k)) ** 2
+
+
+def root_follow(offsets: dict, w: dict, rate_hz: float, legs: dict | None = None):
     """(F, 3) how far the root moves sideways and forwards (and up) so that
-    the planted feet stand on their pins with the pose's angles: per foot,
-    offsets {side: (F, 3)} from its ankle to its pin times its contact
-    weight w {side: (F,)} (0 free, 1 planted); the mean over the feet by
-    their weights where one is planted (weight sum over 0.5), across the
-    free frames between contacts a straight line from one contact's to the
-    next, smoothed (ROOT_FOLLOW_S). Up, only where the planted feet's pins
-    stand higher than the pose puts them (their weighted mean's rise): a
-    leg does not bend its nearly straight knee to lift a planted foot, the
-    body rises (measured on the retarget table: the thighs 1.4x 4.34 ->
-    4.28 deg, the robot 5.91 -> 5.88; following them down too, the robot
-    5.97, the default 4.68: the legs reach down, and root_drop lowers the
-    hips where they cannot). None without contacts."""
+    the planted feet stand on their pins with the least change of the legs'
+    angles: per foot, offsets {side: (F, 3)} from its ankle to its pin times
+    its contact weight w {side: (F,)} (0 free, 1 planted), and its leg's
+    stiffness (leg_stiffness: {side: (u, c_across, c_along)}; None: alike in
+    every direction, the feet's mean by weight). Where one foot is planted
+    the root takes its whole offset (no angle changes); where both are, the
+    move that turns their bones least by their stiffness (weighted least
+    squares: a nearly straight leg keeps its length, a bent one gives).
+    Where a foot is planted (weight sum over 0.5), across the free frames
+    between contacts a straight line from one contact's to the next, smoothed
+    (ROOT_FOLLOW_S). Up only, never down: a leg does not bend its nearly
+    straight knee to lift a planted foot, the body rises (measured on the
+    retarget table: the thighs 1.4x 4.34 -> 4.28 deg, the robot 5.91 ->
+    5.88; following them down too, the robot 5.97, the default 4.68: the
+    legs reach down, and root_drop lowers the hips where they cannot; the
+    least squares over both legs, against their mean: thighs 1.4x 4.28 ->
+    4.22, a lunge 1.14 -> 0.63 over the own rig). None without contacts."""
     sides = list(offsets)
     W = np.sum([w[s] for s in sides], axis=0)
     on = W > 0.5
     if not np.any(on):
         return None
-    num = np.sum([offsets[s] for s in sides], axis=0)
-    d = num / np.maximum(W, 1e-12)[:, None]
+    if legs is None:
+        d = np.sum([offsets[s] for s in sides], axis=0) / np.maximum(W, 1e-12)[:, None]
+    else:
+        d = _least_turn(offsets, w, legs, sides)
     d[:, 1] = np.maximum(d[:, 1], 0.0)
     out = np.zeros((len(W), 3))
     for i in range(3):
         out[:, i] = gaussian_smooth(across_free(d[:, i], on), ROOT_FOLLOW_S * rate_hz)
     return out
+
+
+def _least_turn(offsets: dict, w: dict, legs: dict, sides) -> np.ndarray:
+    """(F, 3) the move x minimising sum_s w_s (o_s - x)^T M_s (o_s - x), o_s the
+    offsets over their weights, M_s = c_across I + (c_along - c_across) u u^T
+    (leg_stiffness): x = A^-1 b with A = sum w_s M_s = alpha I + sum_s beta_s u_s
+    u_s^T, solved rank one at a time (Sherman-Morrison), no 3 x 3 per frame."""
+    alpha = np.zeros(len(next(iter(w.values()))))
+    b = np.zeros_like(offsets[sides[0]])
+    terms = []
+    for s in sides:
+        u, c_x, c_a = legs[s]
+        o = offsets[s]                                  # (already times the weight)
+        b += c_x[:, None] * o + ((c_a - c_x) * np.sum(u * o, axis=-1))[:, None] * u
+        alpha += w[s] * c_x
+        terms.append((u, w[s] * (c_a - c_x)))
+    alpha = np.maximum(alpha, 1e-12)
+
+    def inv(y, upto):
+        """(alpha I + the first `upto` rank-one terms)^-1 y."""
+        if upto == 0:
+            return y / alpha[:, None]
+        u, beta = terms[upto - 1]
+        x, z = inv(y, upto - 1), inv(u, upto - 1)
+        k = beta * np.sum(u * x, axis=-1) / (1.0 + beta * np.sum(u * z, axis=-1))
+        return x - k[:, None] * z
+
+    return inv(b, len(terms))
 
 
 def gaussian_smooth(x, sigma: float):
@@ -903,16 +959,16 @@ def retarget(actor, character, rot, trans, planted: dict, rate_hz: float, opts, 
         pins[s][:, 1] = P[legs[s][2]][:, 1] + wy[s] * (y_planted - P[legs[s][2]][:, 1])
     # the root follows the planted feet: where the carried pose's ankle is off its pin (the character's
     # legs and hips turn the same angles over other lengths), the whole body moves, not the legs' angles
-    shift = root_follow({s: pins[s] - P[legs[s][2]] for s in SIDES}, ws, rate_hz)
+    bones = {s: [float(np.linalg.norm(gpos_T[legs[s][i + 1]] - gpos_T[legs[s][i]])) for i in (0, 1)] for s in SIDES}
+    stiff = {s: leg_stiffness(P[legs[s][2]] - P[legs[s][0]], *bones[s]) for s in SIDES}
+    shift = root_follow({s: pins[s] - P[legs[s][2]] for s in SIDES}, ws, rate_hz, stiff)
     if shift is not None:
         move_root(shift)
         rep["root_follow_cm_mean"] = round(float(np.mean(Q.norm(shift))) * 100, 3)
     # the hips go down where a planted foot is out of the leg's reach (smoothly, never up)
     drop = np.zeros(F)
     for s in SIDES:
-        a, b, c = legs[s]
-        L = float(np.linalg.norm(gpos_T[b] - gpos_T[a]) + np.linalg.norm(gpos_T[c] - gpos_T[b]))
-        drop = np.maximum(drop, root_drop(P[a], pins[s], wy[s], L, opts.leg_soft_reach_m))
+        drop = np.maximum(drop, root_drop(P[legs[s][0]], pins[s], wy[s], sum(bones[s]), opts.leg_soft_reach_m))
     if np.any(drop > 0):
         n = max(1, int(round(ROOT_DROP_S * rate_hz)) | 1)
         drop = _smooth_cover(drop, n)
