@@ -268,6 +268,69 @@ def test_the_hold_raises_shoulders_lower_than_the_actors(walk, monkeypatch):
     assert own["shoulder_lift_m"] == 0.0
 
 
+def _stub_take(truth, actor, far_m, near_m, hold=(0, 60)):
+    """The sensors on the joints themselves (no mount offsets), from the truth's motion; the
+    hold far_m from the transmitter, the rest near_m: (cal, wpos, wquat, pos_tx)."""
+    from mocap7.solve.calibrate import Calibration
+    G, P = fk_motion(truth)
+    P = P * truth.skeleton.units_m
+    sites = ("hip", "chest", "head", "left_hand", "right_hand", "left_foot", "right_foot")
+    roles = ("hips", "chest", "head", "left_hand", "right_hand", "left_foot", "right_foot")
+    js = [actor.roles[x] for x in roles]
+    S = len(sites)
+    cal = Calibration(window=hold, R_wt=Q.IDENTITY.copy(), t_wt=np.zeros(3), mount_rot=np.tile(Q.IDENTITY, (S, 1)),
+                      mount_off=np.zeros((S, 3)), sites=sites, bones=js, ratios={"leg": 1.0, "arm": 1.0, "spine": 1.0})
+    pos_tx = np.zeros((truth.frames, S, 3))
+    pos_tx[..., 0] = near_m
+    pos_tx[hold[0]:hold[1], :, 0] = far_m
+    return cal, P[:, js], G[:, js], pos_tx
+
+
+def _limb(ch, side, limb):
+    a, b, c = (f"{side}_{k}" for k in RT.LIMB_JOINTS[limb])
+    return _seg(ch, a, b) + _seg(ch, b, c)
+
+
+def test_a_hold_far_out_that_read_the_legs_long_and_the_arms_short(walk):
+    """The hold 3 m from the transmitter bent the chain ratios: the actor
+    model's legs 6 % long, its arms 6 % short. The take's frames near the
+    transmitter read them: the legs, which straighten in a walk, come back
+    to within LEG_STRAIGHT of the actor's (never shorter than they reach);
+    the arms, which reach no further than straight, to their reach (less
+    the straps' give). With the hold near the transmitter, or with too few
+    near frames after it, nothing changes."""
+    truth, actor, _ = walk
+    model = scaled_character(actor, legs=1.06, arms=0.94)
+    cal, wpos, wquat, pos_tx = _stub_take(truth, actor, 3.0, 1.0)
+    out, rep = RT.measure_limbs(model, cal, wpos, wquat, pos_tx, truth.fps)
+    assert rep["limbs_hold_range_m"] == pytest.approx(3.0)
+    for side in RT.SIDES:
+        leg, arm = _limb(out, side, "leg"), _limb(out, side, "arm")
+        assert _limb(actor, side, "leg") - 0.005 < leg < _limb(actor, side, "leg") / RT.LEG_STRAIGHT + 0.005
+        assert leg < _limb(model, side, "leg") - 0.02
+        assert _limb(model, side, "arm") + 0.01 < arm < _limb(actor, side, "arm") + 0.005
+        assert rep[f"{side}_leg_cm"] == pytest.approx(leg * 100, abs=0.01)
+    # the hold near the transmitter: its ratios stand
+    cal_n, wpos_n, wquat_n, pos_n = _stub_take(truth, actor, 1.2, 1.0)
+    assert RT.measure_limbs(model, cal_n, wpos_n, wquat_n, pos_n, truth.fps) == (model, {})
+    # the take never comes near the transmitter after the hold: nothing to read
+    far = pos_tx.copy()
+    far[..., 0] = 3.0
+    out_f, rep_f = RT.measure_limbs(model, cal, wpos, wquat, far, truth.fps)
+    assert out_f is model and rep_f == {}
+
+
+def test_limb_bounds_legs_from_above_arms_from_below():
+    """A leg straightens to LEG_STRAIGHT somewhere (its length at most the
+    largest distance over that); an arm reaches no further than straight
+    (at least the REACH_QUANTILE less the straps' give)."""
+    d = np.linspace(0.70, 0.80, 1001)
+    lo, hi = RT.limb_bounds(d, leg=True)
+    assert lo == -np.inf and hi == pytest.approx(0.80 / RT.LEG_STRAIGHT)
+    lo, hi = RT.limb_bounds(d, leg=False)
+    assert hi == np.inf and lo == pytest.approx(np.quantile(d, RT.REACH_QUANTILE) - RT.REACH_SLACK_M)
+
+
 def test_planted_feet_through_the_floor_raise_the_body_not_bend_the_knees(monkeypatch):
     """The actor model standing, then its last third 6 mm into the floor
     (the IK lets a planted sensor's noise touch 5 mm into it), onto the
@@ -613,6 +676,37 @@ def test_robot_is_fitted_as_a_person_and_keeps_the_pose(shared, tmp_path):
 
 
 @pytest.mark.shared
+def test_a_capture_held_at_the_edge_of_the_range_keeps_its_legs(shared, monkeypatch):
+    """The shared run was held 3.1 m from the transmitter: its hold reads
+    the actor's legs 6 cm long onto a character of other proportions (legs
+    1.2x, spine 0.9x). The run's frames near the transmitter bring them
+    back to within 3 cm of the actor's 80.1, and the pose nearer the
+    truth's (MPSAE 9.40 -> 7.59 deg, the actor's own rig 7.49)."""
+    import tempfile
+
+    from mocap7.take import importer
+    base = str(shared("data", "captures") / "dataset-1_run_happy_001")
+    meta = json.load(open(base + ".json"))
+    with tempfile.TemporaryDirectory() as d:
+        t = str(pathlib.Path(d) / "t.m7")
+        importer.import_fob(base + ".fob", t, rate_hz=meta["rate_hz"], birds=meta["birds"],
+                            full_scale_in=meta["full_scale_in"], sites=meta["sites"])
+        streams = m7log.read_streams(t)
+    truth = bvh.load(base + ".truth.bvh")
+    actor = character_from_skeleton(truth.skeleton, name="truth", motion=truth)
+    ch = scaled_character(actor, legs=1.2, spine=0.9)
+    res = _solve(streams, ch)
+    m = res.report["actor_model"]
+    assert m["limbs_hold_range_m"] > 2.9
+    for side in RT.SIDES:
+        assert m[f"{side}_leg_model_cm"] > _limb(actor, side, "leg") * 100 + 5.0
+        assert abs(m[f"{side}_leg_cm"] - _limb(actor, side, "leg") * 100) < 3.0
+    monkeypatch.setattr(RT, "measure_limbs", lambda a, *x, **k: (a, {}))
+    held = _solve(streams, ch)
+    e, e_held = (evaluate_retarget(r.motion, truth, ch.roles)["mpsae_deg"] for r in (res, held))
+    assert e < e_held - 1.0
+
+
 def test_same_rig_accuracy_unchanged_on_a_capture(shared):
     """The actor's own rig on an independent capture: the same numbers as
     before the retarget (the stage does nothing on it)."""

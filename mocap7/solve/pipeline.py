@@ -250,9 +250,12 @@ def strap_bones(cs: SensorStreams, template, cal, wpos, wquat, chest_ok: bool, p
 
 def measured_actor(actor, cal, cs: SensorStreams, wpos, wquat):
     """What the hold cannot tell apart (the shoulders' width from the arms' length), the take
-    can (retarget.measure_shoulders). Returns (actor, its report)."""
+    can (retarget.measure_shoulders); and where the hold stood far from the transmitter, the
+    limbs' lengths too (retarget.measure_limbs). Returns (actor, its report)."""
     hold = np.median(cs.pos[cal.window[0]:cal.window[1]], axis=0)
-    return RT.measure_shoulders(actor, cal, wpos, wquat, cs.rate_hz, hold)
+    actor, rep = RT.measure_shoulders(actor, cal, wpos, wquat, cs.rate_hz, hold)
+    actor, limbs = RT.measure_limbs(actor, cal, wpos, wquat, cs.pos, cs.rate_hz)
+    return actor, {**rep, **limbs}
 
 
 def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None = None, progress=None,

@@ -406,6 +406,110 @@ def measure_shoulders(actor, cal, wpos, wquat, rate_hz: float, hold_tx=None):
     return out, rep
 
 
+# ------------------------------------------------------------------ the limbs, where the hold stood far out
+
+LIMB_NEAR_M = 1.5        # a limb's two sensors this near the transmitter read it to ~1 cm (DISTORTION_CM_PER_M2)
+LIMB_MIN_S = 0.5         # seconds of such frames (after the hold and a second) needed to read a limb
+LEG_STRAIGHT = 0.97      # a person's legs straighten to at least this share of their length in a take (the
+                         # shared run: 0.973, near the transmitter; walks and stands 0.98-1.0)
+REACH_QUANTILE = 0.99    # of an arm's wrist-to-shoulder distances: what the arm reaches at least ...
+REACH_SLACK_M = 0.01     # ... less this (the straps' give about their distances from the joints: SITE_SIGMA)
+LIMB_LIMBS = {"leg": ("hip", "hips", "foot"), "arm": ("chest", "chest", "hand")}   # base sensor, base role, end
+
+
+def limb_bounds(d, leg: bool) -> tuple[float, float]:
+    """(lower, upper) bounds of a limb's length (metres) from its base-to-end
+    distances d (F,) over frames read well. An arm reaches no further than
+    straight: at least the REACH_QUANTILE of them less REACH_SLACK_M, and
+    need not ever straighten (no upper bound). A leg straightens to
+    LEG_STRAIGHT of its length somewhere: at most their largest over that;
+    its reach says nothing (the hip joints sit on the hip sensor's bone by
+    the character's pelvis, a robot's 13 cm off a person's: its legs read
+    1.4 cm long)."""
+    if leg:
+        return -np.inf, float(np.max(d)) / LEG_STRAIGHT
+    return float(np.quantile(d, REACH_QUANTILE)) - REACH_SLACK_M, np.inf
+
+
+def measure_limbs(actor, cal, wpos, wquat, pos_tx, rate_hz: float):
+    """The actor model's legs and arms as long as the take says, where the
+    hold stood far from the transmitter. There the field's distortion
+    (about DISTORTION_CM_PER_M2 r^2) bends the hold's sensors by
+    centimetres, and the chain ratios fitted to them read the limbs that
+    much off (the shared run held at 3.1 m: the legs 6 cm long on every
+    character not the actor's own; a walk held at 2.3 m: the arms 6.5 %
+    short). Frames with the limb's sensors within LIMB_NEAR_M read it to a
+    centimetre: each limb's length from its base joint (the hip joint on
+    the hip sensor's bone, the shoulder joint on the chest's) to its end
+    (the ankle, the wrist) is brought within limb_bounds of those frames,
+    by at most twice the distortion at the hold's range (its two ends bent
+    apart). The end joint moves, the mounts stay (far out they are the
+    strap sites' already: calibrate.blend_with_site); the bones of the limb
+    share the change by their lengths. Nothing where the hold stood within
+    LIMB_NEAR_M, or with straps around the wrists or ankles (their joints
+    are read off other bones). pos_tx (F, S, 3): the sensors in the
+    transmitter's frame, metres. Returns (actor, report: the hold's range and the limbs
+    changed, their lengths before and after; {} where none changed)."""
+    sites = list(cal.sites)
+    rep: dict = {}
+    need = [x for b, _, e in LIMB_LIMBS.values() for x in [b] + [f"{sd}_{e}" for sd in SIDES]]
+    if cal.lower or any(x not in sites or cal.bones[sites.index(x)] < 0 for x in need):
+        return actor, rep
+    a0, a1 = cal.window
+    r_hold = float(np.mean(np.linalg.norm(np.median(pos_tx[a0:a1], axis=0), axis=-1)))
+    if r_hold <= LIMB_NEAR_M:
+        return actor, rep
+    rep["limbs_hold_range_m"] = round(r_hold, 2)
+    cap = 2.0 * DISTORTION_CM_PER_M2 * 0.01 * r_hold ** 2
+    # the take's frames from a second after the hold (at most SHOULDER_FRAMES of them, evenly spread)
+    F = pos_tx.shape[0]
+    step = max(1, int(np.ceil(F / SHOULDER_FRAMES)))
+    idx = np.arange(0, F, step)
+    idx = idx[(idx < a0) | (idx >= a1 + int(round(rate_hz)))]
+    rng = np.linalg.norm(pos_tx[idx], axis=-1)                       # (n, S)
+    r = actor.roles
+    grot_T, gpos_T = tpose_m(actor)
+    _, P0 = actor.tpose_fk()
+    bones = sensor_bones(cal, wpos[idx], wquat[idx], need)
+    goal = {}
+    for limb, (base, base_role, end) in LIMB_LIMBS.items():
+        g_b, p_b = bones[base]
+        D_b = Q.mul(g_b, Q.conj(grot_T[r[base_role]]))
+        for side in SIDES:
+            near = (rng[:, sites.index(base)] < LIMB_NEAR_M) & (rng[:, sites.index(f"{side}_{end}")] < LIMB_NEAR_M)
+            if near.sum() * step < LIMB_MIN_S * rate_hz:
+                continue
+            a, b, c = (r[f"{side}_{k}"] for k in LIMB_JOINTS[limb])
+            top = p_b[near] + Q.rotate(D_b[near], gpos_T[a] - gpos_T[r[base_role]])
+            d = Q.norm(bones[f"{side}_{end}"][1][near] - top)
+            if limb == "arm":
+                # where the shoulder girdle moves (the hand above the shoulder, far forward or across
+                # the body) the wrist reaches further than the arm: not read (shoulder_bounds' rule)
+                flip = np.array([1.0 if side == "left" else -1.0, 1.0, 1.0])
+                h = Q.inv_rotate(D_b[near], bones[f"{side}_{end}"][1][near] - top) * flip
+                u = Q.unscale(h, np.maximum(Q.norm(h), 1e-9))
+                ok = (u[:, 1] < 0.2) & (u[:, 2] < 0.5) & (u[:, 0] > -0.5)
+                if ok.sum() * step < LIMB_MIN_S * rate_hz:
+                    continue
+                d = d[ok]
+            L = float(np.linalg.norm(gpos_T[b] - gpos_T[a]) + np.linalg.norm(gpos_T[c] - gpos_T[b]))
+            lo, hi = limb_bounds(d, limb == "leg")
+            new = float(np.clip(np.clip(L, lo, hi), L - cap, L + cap))
+            if abs(new - L) < 1e-4:
+                continue
+            f = new / L
+            rep[f"{side}_{limb}_cm"] = round(new * 100, 2)
+            rep[f"{side}_{limb}_model_cm"] = round(L * 100, 2)
+            goal[f"{side}_{LIMB_JOINTS[limb][1]}"] = P0[a] + f * (P0[b] - P0[a])
+            goal[f"{side}_{LIMB_JOINTS[limb][2]}"] = P0[a] + f * (P0[c] - P0[a])
+    if not goal:
+        return actor, {}
+    world = _bones_to(actor, goal, _segments(trunk=False), grot_T)
+    out = with_offsets(actor, _offsets(actor.skeleton, grot_T, world))
+    out.name = actor.name
+    return out, rep
+
+
 # ------------------------------------------------------------------ kinematics of a few joints
 
 def _fk_joints(sk, rot, trans, joints, units_m, G: dict | None = None):
