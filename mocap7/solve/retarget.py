@@ -723,12 +723,12 @@ def root_follow(offsets: dict, w: dict, rate_hz: float, legs: dict | None = None
     """(F, 3) how far the root moves sideways and forwards (and up) so that
     the planted feet stand on their pins with the least change of the legs'
     angles: per foot, offsets {side: (F, 3)} from its ankle to its pin times
-    its contact weight w {side: (F,)} (0 free, 1 planted), and its leg's
-    stiffness (leg_stiffness: {side: (u, c_across, c_along)}; None: alike in
-    every direction, the feet's mean by weight). Where one foot is planted
-    the root takes its whole offset (no angle changes); where both are, the
-    move that turns their bones least by their stiffness (weighted least
-    squares: a nearly straight leg keeps its length, a bent one gives).
+    its contact weight w {side: (F,)} (0 free, 1 planted), and its leg
+    ({side: (hip to ankle (F, 3), thigh, shank)}, metres; None: the feet's
+    mean by weight). Where one foot is planted the root takes its whole
+    offset (no angle changes); where both are, the move that turns their
+    bones least by their stiffness (leg_stiffness, weighted least squares: a
+    nearly straight leg keeps its length, a bent one gives).
     Where a foot is planted (weight sum over 0.5), across the free frames
     between contacts a straight line from one contact's to the next, smoothed
     (ROOT_FOLLOW_S). Up only, never down: a leg does not bend its nearly
@@ -743,10 +743,12 @@ def root_follow(offsets: dict, w: dict, rate_hz: float, legs: dict | None = None
     on = W > 0.5
     if not np.any(on):
         return None
-    if legs is None:
-        d = np.sum([offsets[s] for s in sides], axis=0) / np.maximum(W, 1e-12)[:, None]
-    else:
-        d = _least_turn(offsets, w, legs, sides)
+    d = np.sum([offsets[s] for s in sides], axis=0) / np.maximum(W, 1e-12)[:, None]
+    both = np.flatnonzero(on & np.all([w[s] > 0.0 for s in sides], axis=0)) if legs is not None else []
+    if len(both):
+        # (with one foot's weight alone the least squares is its offset: the mean above)
+        stiff = {s: leg_stiffness(legs[s][0][both], legs[s][1], legs[s][2]) for s in sides}
+        d[both] = _least_turn({s: offsets[s][both] for s in sides}, {s: w[s][both] for s in sides}, stiff, sides)
     d[:, 1] = np.maximum(d[:, 1], 0.0)
     out = np.zeros((len(W), 3))
     for i in range(3):
@@ -1064,8 +1066,8 @@ def retarget(actor, character, rot, trans, planted: dict, rate_hz: float, opts, 
     # the root follows the planted feet: where the carried pose's ankle is off its pin (the character's
     # legs and hips turn the same angles over other lengths), the whole body moves, not the legs' angles
     bones = {s: [float(np.linalg.norm(gpos_T[legs[s][i + 1]] - gpos_T[legs[s][i]])) for i in (0, 1)] for s in SIDES}
-    stiff = {s: leg_stiffness(P[legs[s][2]] - P[legs[s][0]], *bones[s]) for s in SIDES}
-    shift = root_follow({s: pins[s] - P[legs[s][2]] for s in SIDES}, ws, rate_hz, stiff)
+    shift = root_follow({s: pins[s] - P[legs[s][2]] for s in SIDES}, ws, rate_hz,
+                        {s: (P[legs[s][2]] - P[legs[s][0]], *bones[s]) for s in SIDES})
     if shift is not None:
         move_root(shift)
         rep["root_follow_cm_mean"] = round(float(np.mean(Q.norm(shift))) * 100, 3)
