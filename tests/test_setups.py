@@ -188,6 +188,33 @@ def test_strap_place_found(straps, kind, place, clip, char, tmp_path):
     assert len(off) == 3
 
 
+def test_hands_do_not_ride_along_with_a_head_strap_found(tmp_path, monkeypatch):
+    """A head strapped on the forehead is found; the hands, on the backs as
+    documented, must not switch to the wrist with it: the arm's ratio takes
+    up a hand strap's distance along the arm, so with the head's switch they
+    rode along by a hair of chi-square, and onto the default the arms read
+    17 % long (a simulated byebye: MPSAE 4.87 -> 9.41 deg). On the whole
+    fixture walk, seed 3, both ways: a wrist read without the tie rule."""
+    from mocap7.character.model import default_character
+    from mocap7.solve import calibrate as C
+    truth = bvh.load(str(FIXTURES / "walk_normal.truth.bvh"))
+    p, _ = take_of(tmp_path, truth, seed=3, straps={"head": "forehead"})
+    doc, _ = take_of(tmp_path, truth, name="doc", seed=3)
+    ch = default_character()
+
+    def places_ratio(path):
+        res = solve(path, ch, workers=1)
+        m = res.report["calibration"]["mounts"]
+        return {s: v["place"] for s, v in m.items()}, res.report["calibration"]["ratios"]["arm"]
+
+    got, arm = places_ratio(p)
+    assert got["head"] == "forehead" and got["left_hand"] == got["right_hand"] == "back"
+    assert arm == pytest.approx(places_ratio(doc)[1], rel=0.03)
+    monkeypatch.setattr(C, "HAND_TIE_CHI2", 0.0)
+    rode, arm_rode = places_ratio(p)
+    assert rode["left_hand"] == "wrist" and arm_rode > 1.1 * arm
+
+
 def test_wrist_straps_solve_within_the_setups_bound(clip, char, tmp_path):
     """A known limit (docs/calibration.md): the hold cannot tell a wrist strap from an arm 12 %
     shorter with the strap on the back of the hand (the body's ratios are free), so the place

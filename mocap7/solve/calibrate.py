@@ -83,6 +83,7 @@ DEFAULT_PLACE = {"hip": "back", "chest": "sternum", "head": "top", "hand": "back
 LOWER_PLACE = {"hand": "wrist", "foot": "ankle"}
 PLACE_SWITCH_CHI2 = 4.0   # another place must explain the hold this much better (chi-square) than the one assumed
 PLACE_SWITCH_SHARE = 0.6  # ... and leave at most this share of its residual (a distorted field leaves much)
+HAND_TIE_CHI2 = 0.5       # the hands' place switched with another kind's that explains less than this on its own: a tie
 
 
 #: the instep, the heel and the outer ankle from the ankle joint of a foot standing flat (metres,
@@ -778,8 +779,9 @@ def _choose_places(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c
     explain the hold clearly better (by PLACE_SWITCH_CHI2 of the whole fit's chi-square, and to
     PLACE_SWITCH_SHARE of it). Hands, feet and head are tried together (two straps read wrong at
     once each explain only part of the misfit), hip and chest after; both hands alike, both feet
-    alike; a sensor riding on the bone above its joint is at the wrist / ankle. Returns
-    {site: place}."""
+    alike; a sensor riding on the bone above its joint is at the wrist / ankle; the hands'
+    switch, made with another kind's, explains the hold better on its own (HAND_TIE_CHI2).
+    Returns {site: place}."""
     def doc(x):
         return LOWER_PLACE[site_kind(x)] if x in lower else next(iter(PLACES[site_kind(x)]))
 
@@ -812,6 +814,16 @@ def _choose_places(cal_pos, bones, sites, axes, gpos_T, parents, chain, scale, c
         if scored:
             c2, t = min(scored, key=lambda z: z[0])
             if c2 < best - PLACE_SWITCH_CHI2 and c2 < PLACE_SWITCH_SHARE * best:
+                # the hands' switch must hold on its own: the arm's ratio takes up their strap's
+                # distance along the arm, so with another kind's switch they ride along by a hair of
+                # chi-square (a forehead head strap found, the hands went to the wrist with it by
+                # 0.07: onto the default the arms read 17 % long, MPSAE 4.87 -> 9.41 deg; real wrist
+                # straps explain 1.1-2.7 of it on their own)
+                back = dict(t, **{x: cur[x] for x in sites if site_kind(x) == "hand"})
+                if back != t and back != cur:
+                    cb = chi2(back)
+                    if cb < c2 + HAND_TIE_CHI2:
+                        t, c2 = back, cb
                 cur, best = t, c2
     return cur
 
