@@ -676,23 +676,28 @@ def test_robot_is_fitted_as_a_person_and_keeps_the_pose(shared, tmp_path):
 
 
 @pytest.mark.shared
-def test_a_capture_held_at_the_edge_of_the_range_keeps_its_legs(shared, monkeypatch):
-    """The shared run was held 3.1 m from the transmitter: its hold reads
-    the actor's legs 6 cm long onto a character of other proportions (legs
-    1.2x, spine 0.9x). The run's frames near the transmitter bring them
-    back to within 3 cm of the actor's 80.1, and the pose nearer the
-    truth's (MPSAE 9.40 -> 7.59 deg, the actor's own rig 7.49)."""
+def _capture(shared, name):
+    """A shared capture imported as `mocap7 import` does: (streams, truth)."""
     import tempfile
 
     from mocap7.take import importer
-    base = str(shared("data", "captures") / "dataset-1_run_happy_001")
+    base = str(shared("data", "captures") / f"dataset-1_{name}")
     meta = json.load(open(base + ".json"))
     with tempfile.TemporaryDirectory() as d:
         t = str(pathlib.Path(d) / "t.m7")
         importer.import_fob(base + ".fob", t, rate_hz=meta["rate_hz"], birds=meta["birds"],
                             full_scale_in=meta["full_scale_in"], sites=meta["sites"])
         streams = m7log.read_streams(t)
-    truth = bvh.load(base + ".truth.bvh")
+    return streams, bvh.load(base + ".truth.bvh")
+
+
+def test_a_capture_held_at_the_edge_of_the_range_keeps_its_legs(shared, monkeypatch):
+    """The shared run was held 3.1 m from the transmitter: its hold reads
+    the actor's legs 6 cm long onto a character of other proportions (legs
+    1.2x, spine 0.9x). The run's frames near the transmitter bring them
+    back to within 3 cm of the actor's 80.1, and the pose nearer the
+    truth's (MPSAE 9.40 -> 7.59 deg, the actor's own rig 7.49)."""
+    streams, truth = _capture(shared, "run_happy_001")
     actor = character_from_skeleton(truth.skeleton, name="truth", motion=truth)
     ch = scaled_character(actor, legs=1.2, spine=0.9)
     res = _solve(streams, ch)
@@ -710,17 +715,7 @@ def test_a_capture_held_at_the_edge_of_the_range_keeps_its_legs(shared, monkeypa
 def test_same_rig_accuracy_unchanged_on_a_capture(shared):
     """The actor's own rig on an independent capture: the same numbers as
     before the retarget (the stage does nothing on it)."""
-    import tempfile
-
-    from mocap7.take import importer
-    base = str(shared("data", "captures") / "dataset-1_walk-left_giant_001")
-    meta = json.load(open(base + ".json"))
-    with tempfile.TemporaryDirectory() as d:
-        t = str(pathlib.Path(d) / "t.m7")
-        importer.import_fob(base + ".fob", t, rate_hz=meta["rate_hz"], birds=meta["birds"],
-                            full_scale_in=meta["full_scale_in"], sites=meta["sites"])
-        streams = m7log.read_streams(t)
-    truth = bvh.load(base + ".truth.bvh")
+    streams, truth = _capture(shared, "walk-left_giant_001")
     ch = character_from_skeleton(truth.skeleton, name="truth", motion=truth)
     e = evaluate(_solve(streams, ch).motion, truth)
     # bench/results/accuracy.md before the retarget: 1.24 cm, knees 1.45, MPSAE 2.85; since (the
