@@ -160,10 +160,11 @@ def calibrate_buffer(streams: SensorStreams, template, opts: SolveOptions, near:
     cal = calibrate(cs, template, window, chest_ok, pose, lower=opts.lower_bones, own_body=own_body)
     wpos, wquat = cal.to_world(cs.pos, cs.quat)
     cal.actor["pose"] = pose
-    # then as the batch solve goes on: the shoulders from the take so far (pipeline.measured_actor)
+    # then as the batch solve goes on: the shoulders from the take so far (pipeline.measured_actor;
+    # the limbs kept as the hold read them: a leg shortened mid-stream would turn the knees at once)
     actor = RT.actor_of(template, cal)
     if chest_ok and (actor is not template or not own_body):
-        actor = measured_actor(actor, cal, cs, wpos, wquat)[0]
+        actor = measured_actor(actor, cal, cs, wpos, wquat, limbs=False)[0]
     return cal, window, cs.frames, chest_ok, actor
 
 

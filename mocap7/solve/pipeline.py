@@ -248,14 +248,18 @@ def strap_bones(cs: SensorStreams, template, cal, wpos, wquat, chest_ok: bool, p
     return cal, wpos, wquat, bones
 
 
-def measured_actor(actor, cal, cs: SensorStreams, wpos, wquat):
+def measured_actor(actor, cal, cs: SensorStreams, wpos, wquat, limbs: bool = True):
     """What the hold cannot tell apart (the shoulders' width from the arms' length), the take
     can (retarget.measure_shoulders); and where the hold stood far from the transmitter, the
-    limbs' lengths too (retarget.measure_limbs). Returns (actor, its report)."""
+    limbs' lengths too (retarget.measure_limbs; limbs=False: not, as live, where a leg shortened
+    when the actor first comes near the transmitter would turn the knees mid-stream). Returns
+    (actor, its report)."""
     hold = np.median(cs.pos[cal.window[0]:cal.window[1]], axis=0)
     actor, rep = RT.measure_shoulders(actor, cal, wpos, wquat, cs.rate_hz, hold)
-    actor, limbs = RT.measure_limbs(actor, cal, wpos, wquat, cs.pos, cs.rate_hz)
-    return actor, {**rep, **limbs}
+    if not limbs:
+        return actor, rep
+    actor, more = RT.measure_limbs(actor, cal, wpos, wquat, cs.pos, cs.rate_hz)
+    return actor, {**rep, **more}
 
 
 def solve_streams(streams: SensorStreams, character, opts: SolveOptions | None = None, progress=None,
