@@ -32,9 +32,10 @@ only hold_floor: the body raised where planted feet sink below the hold):
      point on the floor; the root follows the pins sideways and forwards
      (the legs keep their angles where the other proportions would slide
      the foot; with both feet planted, the move that turns the legs' bones
-     least: a nearly straight leg keeps its length) and up, never down, and rises where a planted foot would go
-     through the floor (planted_floor_rise): a nearly straight knee bends by
-     degrees for a lift of millimetres; no foot below the floor at any time; the leg reaches
+     least: a nearly straight leg keeps its length) and up, never down, and
+     rises where a planted foot would go through the floor
+     (planted_floor_rise): a nearly straight knee bends by degrees for a
+     lift of millimetres; no foot below the floor at any time; the leg reaches
      the rest by a two-bone solve in the plane the pose's knee bends in,
      never past full stretch (a soft reach from where the pose is: no knee
      pop);
@@ -484,7 +485,8 @@ def measure_limbs(actor, cal, wpos, wquat, pos_tx, rate_hz: float):
             d = Q.norm(bones[f"{side}_{end}"][1][near] - top)
             if limb == "arm":
                 # where the shoulder girdle moves (the hand above the shoulder, far forward or across
-                # the body) the wrist reaches further than the arm: not read (shoulder_bounds' rule)
+                # the body) the wrist reaches further than the arm: not read (as shoulder_bounds leaves
+                # those frames out)
                 flip = np.array([1.0 if side == "left" else -1.0, 1.0, 1.0])
                 h = Q.inv_rotate(D_b[near], bones[f"{side}_{end}"][1][near] - top) * flip
                 u = Q.unscale(h, np.maximum(Q.norm(h), 1e-9))
