@@ -6,7 +6,7 @@ MOCAP7  := $(BIN)/mocap7
 STAMP   := $(VENV)/.installed
 SHARED  ?= ../shared
 
-.PHONY: install demo test test-fast check node bench-accuracy bench-speed fit-swivel-prior test-blender clean
+.PHONY: install demo test test-fast check node bench-accuracy bench-speed bench-setups-onto fit-swivel-prior test-blender clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY) on PATH"; exit 1; }
@@ -45,6 +45,10 @@ bench-accuracy: install
 
 bench-speed: install
 	$(BIN)/python bench/speed.py
+
+# The setups table's takes onto characters of other proportions (about 5 min; not in bench-accuracy).
+bench-setups-onto: install
+	$(BIN)/python bench/tables/setups_onto.py --shared $(SHARED)
 
 # Refit the elbow's learned direction (mocap7/data/swivel_prior.json) on the shared clips (docs/solve.md).
 fit-swivel-prior: install
