@@ -91,18 +91,14 @@ def _setup(kw: dict):
     return Setup(**kw)
 
 
-def run_take(args) -> dict:
-    name, data_dir, variant = args        # variant: "" (as set up), "right" (plugged right), "doc" (all documented)
-    from mocap7.character.model import character_from_skeleton
-    from mocap7.errors import Mocap7Error
+def simulated_take(name: str, data_dir: str, variant: str = ""):
+    """TAKES[name] simulated as set up (variant ""), plugged right ("right") or all as documented
+    ("doc"; a far-harsh take: the same take, its hold given by hand). Returns (clip, sim, streams,
+    the calibration option given or None)."""
     from mocap7.formats import bvh
-    from mocap7.solve.options import SolveOptions
-    from mocap7.solve.pipeline import solve_streams
     from mocap7.take import m7log
-    from mocap7.truth.evaluate import evaluate
     from mocap7.truth.simulate import simulate
     clip_name, noise, kw, hold = TAKES[name]
-    seed = _seed(clip_name)
     kw = dict(kw)
     given = None
     if variant == "right":
@@ -112,14 +108,26 @@ def run_take(args) -> dict:
     elif variant == "doc":
         kw = {}
     clip = bvh.load(os.path.join(data_dir, "bandai-namco-1", f"dataset-1_{clip_name}.bvh"))
-    sim = simulate(clip, noise=noise, seed=seed, source=clip_name, setup=_setup(kw), calibration_s=hold)
-    out = {"take": name, "clip": clip_name, "noise": noise, "frames": sim.frames,
-           "hold_range_m": round(float(np.linalg.norm(sim.pos_tx[:max(1, sim.calibration_frames[1])], axis=-1)
-                                       .max()), 2)}
+    sim = simulate(clip, noise=noise, seed=_seed(clip_name), source=clip_name, setup=_setup(kw), calibration_s=hold)
     with tempfile.TemporaryDirectory() as d:
         take = os.path.join(d, "t.m7")
         m7log.write_synthetic(take, sim.header, sim.data, sim.rate_hz, sim.markers)
         streams = m7log.read_streams(take)
+    return clip, sim, streams, given
+
+
+def run_take(args) -> dict:
+    name, data_dir, variant = args        # variant: "" (as set up), "right" (plugged right), "doc" (all documented)
+    from mocap7.character.model import character_from_skeleton
+    from mocap7.errors import Mocap7Error
+    from mocap7.solve.options import SolveOptions
+    from mocap7.solve.pipeline import solve_streams
+    from mocap7.truth.evaluate import evaluate
+    clip_name, noise, kw, hold = TAKES[name]
+    clip, sim, streams, given = simulated_take(name, data_dir, variant)
+    out = {"take": name, "clip": clip_name, "noise": noise, "frames": sim.frames,
+           "hold_range_m": round(float(np.linalg.norm(sim.pos_tx[:max(1, sim.calibration_frames[1])], axis=-1)
+                                       .max()), 2)}
     ch = character_from_skeleton(sim.truth.skeleton, motion=clip)
     try:
         res = solve_streams(streams, ch, SolveOptions(calibration=given or "auto"))
@@ -135,7 +143,7 @@ def run_take(args) -> dict:
     out["warnings"] = list(res.report.get("warnings", []))
     out["sites"] = res.report.get("sites", {})
     from mocap7.truth.simulate import SITES
-    plug = tuple(kw["plug"].split(",")) if "plug" in kw else tuple(SITES)
+    plug = tuple(kw["plug"].split(",")) if "plug" in kw and variant == "" else tuple(SITES)   # (as simulated)
     out["sites_right"] = tuple(out["sites"].get("sites", ())) == plug
     cal = res.report["calibration"]
     out["hold"] = f"{cal['pose']} {cal['window_source']} {cal['window_s'][0]:.1f}-{cal['window_s'][1]:.1f} s"

@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import tempfile
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -26,27 +25,13 @@ def run_take(args) -> dict:
     """One take as set up (variant "") or as documented (variant "doc") onto each character."""
     name, data_dir, variant = args
     from mocap7.errors import Mocap7Error
-    from mocap7.formats import bvh
     from mocap7.solve.options import SolveOptions
     from mocap7.solve.pipeline import solve_streams
-    from mocap7.take import m7log
     from mocap7.truth.evaluate import evaluate_retarget
-    from mocap7.truth.simulate import simulate
     from tables import retarget as RTT
     from tables import setups as S
-    clip_name, noise, kw, hold = S.TAKES[name]
-    kw, given = dict(kw), None
-    if variant == "doc" and name in S.HARSH:
-        given = f"0-{hold:g}"          # the same far take, its hold given by hand (as the setups table)
-    elif variant == "doc":
-        kw = {}
-    clip = bvh.load(os.path.join(data_dir, "bandai-namco-1", f"dataset-1_{clip_name}.bvh"))
-    sim = simulate(clip, noise=noise, seed=S._seed(clip_name), source=clip_name, setup=S._setup(kw),
-                   calibration_s=hold)
-    with tempfile.TemporaryDirectory() as d:
-        take = os.path.join(d, "t.m7")
-        m7log.write_synthetic(take, sim.header, sim.data, sim.rate_hz, sim.markers)
-        streams = m7log.read_streams(take)
+    hold = S.TAKES[name][3]
+    _, sim, streams, given = S.simulated_take(name, data_dir, variant)
     _, chars = RTT._characters(sim.truth, data_dir)
     out = {"take": name, "variant": variant}
     for c in CHARACTERS:

@@ -726,8 +726,8 @@ def root_follow(offsets: dict, w: dict, rate_hz: float, legs: dict | None = None
     the planted feet stand on their pins with the least change of the legs'
     angles: per foot, offsets {side: (F, 3)} from its ankle to its pin times
     its contact weight w {side: (F,)} (0 free, 1 planted), and its leg
-    ({side: (hip to ankle (F, 3), thigh, shank)}, metres; None: the feet's
-    mean by weight). Where one foot is planted the root takes its whole
+    ({side: (hip joint (F, 3), ankle (F, 3), thigh, shank)}, metres; None:
+    the feet's mean by weight). Where one foot is planted the root takes its whole
     offset (no angle changes); where both are, the move that turns their
     bones least by their stiffness (leg_stiffness, weighted least squares: a
     nearly straight leg keeps its length, a bent one gives).
@@ -749,7 +749,7 @@ def root_follow(offsets: dict, w: dict, rate_hz: float, legs: dict | None = None
     both = np.flatnonzero(on & np.all([w[s] > 0.0 for s in sides], axis=0)) if legs is not None else []
     if len(both):
         # (with one foot's weight alone the least squares is its offset: the mean above)
-        stiff = {s: leg_stiffness(legs[s][0][both], legs[s][1], legs[s][2]) for s in sides}
+        stiff = {s: leg_stiffness(legs[s][1][both] - legs[s][0][both], legs[s][2], legs[s][3]) for s in sides}
         d[both] = _least_turn({s: offsets[s][both] for s in sides}, {s: w[s][both] for s in sides}, stiff, sides)
     d[:, 1] = np.maximum(d[:, 1], 0.0)
     out = np.zeros((len(W), 3))
@@ -1069,7 +1069,7 @@ def retarget(actor, character, rot, trans, planted: dict, rate_hz: float, opts, 
     # legs and hips turn the same angles over other lengths), the whole body moves, not the legs' angles
     bones = {s: [float(np.linalg.norm(gpos_T[legs[s][i + 1]] - gpos_T[legs[s][i]])) for i in (0, 1)] for s in SIDES}
     shift = root_follow({s: pins[s] - P[legs[s][2]] for s in SIDES}, ws, rate_hz,
-                        {s: (P[legs[s][2]] - P[legs[s][0]], *bones[s]) for s in SIDES})
+                        {s: (P[legs[s][0]], P[legs[s][2]], *bones[s]) for s in SIDES})
     if shift is not None:
         move_root(shift)
         rep["root_follow_cm_mean"] = round(float(np.mean(Q.norm(shift))) * 100, 3)
